@@ -1,0 +1,236 @@
+"""hloc's file formats: features / global / matches HDF5, pairs, results, intrinsics.
+
+Every reader raises an error that names the file and what is wrong with it. Every HDF5
+writer writes a group under a temporary name and moves it into place only when complete,
+so an interrupted run never leaves a half-written group behind.
+"""
+
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .geometry import pose_matrix, qvec_to_rotmat, rotmat_to_qvec
+
+PARTIAL_GROUP = "__partial__"
+
+
+class FormatError(ValueError):
+    """An input file exists but does not have the expected content."""
+
+
+def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
+    """hloc's key of a pair in matches.h5."""
+    return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
+
+
+def names_to_pair_old(name0: str, name1: str) -> str:
+    """hloc's legacy pair key (still read by hloc)."""
+    return names_to_pair(name0, name1, separator="_")
+
+
+def _require_file(path: Path, what: str) -> Path:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} is not a file: {path}")
+    return path
+
+
+def open_h5(path: Path, mode: str = "r", what: str = "HDF5 file") -> h5py.File:
+    """Open an HDF5 file, turning h5py's opaque errors into ones that name the file."""
+    path = Path(path)
+    if mode == "r":
+        _require_file(path, what)
+    try:
+        return h5py.File(str(path), mode, libver="latest")
+    except OSError as e:
+        raise FormatError(f"{what} {path} is not a readable HDF5 file (truncated or corrupt?): {e}") from e
+
+
+def list_h5_names(path: Path) -> list[str]:
+    """Names of all groups that hold datasets (hloc's list_h5_names), partial groups excluded."""
+    names = set()
+    with open_h5(path) as fd:
+        def visit(_, obj):
+            if isinstance(obj, h5py.Dataset):
+                parent = obj.parent.name.strip("/")
+                if not parent.startswith(PARTIAL_GROUP):
+                    names.add(parent)
+        fd.visititems(visit)
+    return sorted(names)
+
+
+def write_group(fd: h5py.File, name: str, data: dict[str, np.ndarray], attrs: dict | None = None):
+    """Write datasets under group ``name`` atomically (replacing an existing group)."""
+    tmp = f"{PARTIAL_GROUP}/{uuid.uuid4().hex}"
+    grp = fd.create_group(tmp)
+    try:
+        for key, value in data.items():
+            grp.create_dataset(key, data=value)
+        for key, value in (attrs or {}).items():
+            grp.attrs[key] = value
+    except BaseException:
+        del fd[tmp]
+        raise
+    else:
+        if name in fd:
+            del fd[name]
+        fd.move(tmp, name)
+    finally:
+        if len(fd[PARTIAL_GROUP]) == 0:
+            del fd[PARTIAL_GROUP]
+
+
+def clean_partial(fd: h5py.File):
+    """Drop groups left by an interrupted write."""
+    if PARTIAL_GROUP in fd:
+        del fd[PARTIAL_GROUP]
+
+
+def _get_dataset(fd: h5py.File, path: Path, name: str, key: str) -> np.ndarray:
+    if name not in fd:
+        raise KeyError(f"{name!r} is not in {path}")
+    grp = fd[name]
+    if key not in grp:
+        raise FormatError(f"{path}: group {name!r} has no dataset {key!r} (has {sorted(grp.keys())})")
+    return grp[key][()]
+
+
+def read_features(path: Path, name: str, keys=("keypoints", "descriptors", "scores", "image_size")) -> dict:
+    """Local features of one image from an hloc features.h5."""
+    with open_h5(path, what="features file") as fd:
+        return {k: _get_dataset(fd, path, name, k) for k in keys if k != "scores" or "scores" in fd.get(name, {})}
+
+
+def read_keypoints(path: Path, name: str) -> np.ndarray:
+    """Keypoints (N, 2) of one image, hloc convention."""
+    with open_h5(path, what="features file") as fd:
+        kp = _get_dataset(fd, path, name, "keypoints")
+    if kp.ndim != 2 or kp.shape[1] != 2:
+        raise FormatError(f"{path}: keypoints of {name!r} have shape {kp.shape}, expected (N, 2)")
+    return kp
+
+
+def read_global(path: Path, names: list[str]) -> np.ndarray:
+    """Global descriptors (len(names), D) from an hloc global-feats.h5."""
+    with open_h5(path, what="global features file") as fd:
+        desc = [_get_dataset(fd, path, n, "global_descriptor") for n in names]
+    return np.stack(desc, 0) if desc else np.zeros((0, 0), np.float32)
+
+
+def find_pair(fd: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
+    """Key of a pair in an open matches file and whether it is stored reversed (hloc's rules)."""
+    pair = names_to_pair(name0, name1)
+    if pair in fd:
+        return pair, False
+    pair = names_to_pair(name1, name0)
+    if pair in fd:
+        return pair, True
+    for old in (names_to_pair_old(name0, name1), names_to_pair_old(name1, name0)):
+        if old in fd:
+            return old, old != names_to_pair_old(name0, name1)
+    raise KeyError(f"pair ({name0}, {name1}) is not in matches file {fd.filename}")
+
+
+def read_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
+    """Matched index pairs (M, 2) and their scores (M) of (name0, name1)."""
+    with open_h5(path, what="matches file") as fd:
+        pair, reverse = find_pair(fd, name0, name1)
+        matches = fd[pair]["matches0"][()]
+        scores = fd[pair]["matching_scores0"][()] if "matching_scores0" in fd[pair] else np.ones(len(matches))
+    idx = np.where(matches != -1)[0]
+    m = np.stack([idx, matches[idx]], -1)
+    if reverse:
+        m = np.flip(m, -1).copy()
+    return m, scores[idx]
+
+
+def parse_pairs(path: Path) -> list[tuple[str, str]]:
+    """Pairs from a text file, one ``name0 name1`` per line."""
+    path = _require_file(path, "pairs file")
+    pairs = []
+    for i, line in enumerate(path.read_text().splitlines()):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 2:
+            raise FormatError(f"{path}:{i + 1}: expected 'name0 name1', got {line!r}")
+        pairs.append((parts[0], parts[1]))
+    return pairs
+
+
+def parse_retrieval(path: Path) -> dict[str, list[str]]:
+    """Pairs file as {query: [db names in file order]}."""
+    retrieval: dict[str, list[str]] = {}
+    for q, r in parse_pairs(path):
+        retrieval.setdefault(q, []).append(r)
+    return retrieval
+
+
+def write_pairs(path: Path, pairs: list[tuple[str, str]]):
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text("".join(f"{a} {b}\n" for a, b in pairs))
+
+
+def write_poses(path: Path, poses: dict[str, np.ndarray]):
+    """Results file: ``name qw qx qy qz tx ty tz`` of each cam_from_world (4 x 4)."""
+    lines = []
+    for name, T in poses.items():
+        q = rotmat_to_qvec(T[:3, :3])
+        t = T[:3, 3]
+        lines.append(" ".join([name] + [f"{x:.10g}" for x in (*q, *t)]))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text("\n".join(lines) + ("\n" if lines else ""))
+
+
+def read_poses(path: Path) -> dict[str, np.ndarray]:
+    """Results or ground-truth file -> {name: cam_from_world 4 x 4}."""
+    path = _require_file(path, "poses file")
+    poses = {}
+    for i, line in enumerate(path.read_text().splitlines()):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 8:
+            raise FormatError(f"{path}:{i + 1}: expected 'name qw qx qy qz tx ty tz', got {len(parts)} fields")
+        try:
+            vals = np.array(parts[1:], dtype=np.float64)
+        except ValueError as e:
+            raise FormatError(f"{path}:{i + 1}: non-numeric pose: {line!r}") from e
+        q = vals[:4]
+        if not np.isfinite(vals).all() or np.linalg.norm(q) < 1e-8:
+            raise FormatError(f"{path}:{i + 1}: invalid quaternion or translation: {line!r}")
+        poses[parts[0]] = pose_matrix(qvec_to_rotmat(q / np.linalg.norm(q)), vals[4:])
+    return poses
+
+
+def read_intrinsics(path: Path) -> dict[str, dict]:
+    """hloc's ``queries_with_intrinsics.txt``: ``name MODEL w h params...`` -> {name: camera}."""
+    path = _require_file(path, "intrinsics file")
+    cameras = {}
+    for i, line in enumerate(path.read_text().splitlines()):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) < 5:
+            raise FormatError(f"{path}:{i + 1}: expected 'name MODEL width height params...', got {line!r}")
+        try:
+            cameras[parts[0]] = {"model": parts[1], "width": int(parts[2]), "height": int(parts[3]),
+                                 "params": [float(x) for x in parts[4:]]}
+        except ValueError as e:
+            raise FormatError(f"{path}:{i + 1}: non-numeric size or parameters: {line!r}") from e
+    return cameras
+
+
+def write_intrinsics(path: Path, cameras: dict[str, dict]):
+    lines = [" ".join([name, c["model"], str(c["width"]), str(c["height"])] + [f"{p:.10g}" for p in c["params"]])
+             for name, c in cameras.items()]
+    Path(path).write_text("\n".join(lines) + "\n")

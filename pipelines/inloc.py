@@ -1,0 +1,80 @@
+"""The InLoc pipeline on any InLoc-layout directory (the real dataset or a generated one).
+
+extract local features (queries + database) -> global descriptors -> retrieval pairs ->
+matching -> localization (per-pixel 3D + PnP) -> evaluation where ground truth exists,
+otherwise a results file for visuallocalization.net.
+
+    python -m pipelines.inloc --dataset DIR --outputs OUT [--gt FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from hloc_rendernet import (evaluate, extract_features, extract_global, localize, logger, match_features,
+                            pairs_from_retrieval)
+from hloc_rendernet.datasets.inloc import InLocDataset
+
+DEFAULTS = {
+    "local": "xfeat",
+    "global": "vlad",
+    "matcher": "NN-mutual",
+    "num_retrieved": 40,  # the paper's and hloc's InLoc setting
+}
+
+
+def find_gt(dataset_dir: Path, gt: Path | None) -> Path | None:
+    """The ground-truth file to evaluate against: the given one, or query_poses.txt in the dataset."""
+    if gt is not None:
+        if not Path(gt).exists():
+            raise FileNotFoundError(f"ground-truth file not found: {gt}")
+        return Path(gt)
+    candidate = Path(dataset_dir) / "query_poses.txt"
+    return candidate if candidate.exists() else None
+
+
+def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = DEFAULTS["local"],
+        global_: str = DEFAULTS["global"], matcher: str = DEFAULTS["matcher"],
+        num_retrieved: int = DEFAULTS["num_retrieved"], row: str = "Baseline") -> dict | None:
+    """Run the baseline; returns the evaluation (None without ground truth)."""
+    dataset_dir, outputs = Path(dataset_dir), Path(outputs)
+    outputs.mkdir(parents=True, exist_ok=True)
+    dataset = InLocDataset(dataset_dir, cache_dir=outputs)
+    db_names, query_names = dataset.database_names(), dataset.query_names()
+    logger.info("%d database images, %d queries in %s.", len(db_names), len(query_names), dataset_dir)
+    gt = find_gt(dataset_dir, gt)
+
+    features = extract_features.main(extract_features.confs[local], dataset_dir, outputs,
+                                     image_list=query_names + db_names)
+    global_feats = extract_global.main(extract_global.confs[global_], dataset_dir, outputs,
+                                       db_list=db_names, query_list=query_names, local_features=features)
+    pairs = outputs / f"pairs-query-{global_}{num_retrieved}.txt"
+    pairs_from_retrieval.main(global_feats, pairs, num_retrieved, query_list=query_names, db_list=db_names)
+    matches = match_features.main(match_features.confs[matcher], pairs, features, outputs,
+                                  matches=outputs / f"matches-{local}-{matcher}_{pairs.stem}.h5")
+    results = outputs / f"InLoc_hloc-rendernet_{local}_{matcher}_{global_}{num_retrieved}_baseline.txt"
+    localize.main(dataset_dir, pairs, features, matches, results, dataset=dataset,
+                  conf={"fallback_to_retrieved": gt is None})
+    if gt is None:
+        logger.info("No ground truth: submit %s to visuallocalization.net.", results)
+        return None
+    return evaluate.main(results, gt, name=row, json_path=outputs / "eval.json")
+
+
+def add_arguments(parser: argparse.ArgumentParser, outputs_required: bool = True) -> argparse.ArgumentParser:
+    """The options shared by the InLoc and the synthetic pipelines."""
+    parser.add_argument("--outputs", type=Path, required=outputs_required)
+    parser.add_argument("--local", default=DEFAULTS["local"], choices=sorted(extract_features.confs))
+    parser.add_argument("--global", dest="global_", default=DEFAULTS["global"], choices=sorted(extract_global.confs))
+    parser.add_argument("--matcher", default=DEFAULTS["matcher"], choices=sorted(match_features.confs))
+    parser.add_argument("--num_retrieved", type=int, default=DEFAULTS["num_retrieved"])
+    return parser
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataset", type=Path, required=True, help="InLoc-layout dataset root")
+    parser.add_argument("--gt", type=Path, help="ground-truth poses (default: DATASET/query_poses.txt if present)")
+    args = add_arguments(parser).parse_args()
+    run(args.dataset, args.outputs, args.gt, args.local, args.global_, args.matcher, args.num_retrieved)

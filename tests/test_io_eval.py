@@ -1,0 +1,121 @@
+"""hloc file formats, evaluation and the PnP core, on small hand-made data."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from hloc_rendernet import evaluate, io
+from hloc_rendernet.geometry import (camera_center, look_at_rotation, make_camera, pose_error, pose_matrix,
+                                     project)
+from hloc_rendernet.localize import confs, estimate_pose, interpolate_xyz
+
+
+def test_names_to_pair():
+    assert io.names_to_pair("query/iphone7/IMG_1.JPG", "database/cutouts/DUC1/024/a.jpg") == \
+        "query-iphone7-IMG_1.JPG/database-cutouts-DUC1-024-a.jpg"
+    assert io.names_to_pair_old("a/b", "c") == "a-b_c"
+
+
+def test_write_group_atomic(tmp_path):
+    path = tmp_path / "f.h5"
+    with h5py.File(path, "a") as fd:
+        io.write_group(fd, "db/a.jpg", {"keypoints": np.zeros((3, 2), np.float16)})
+
+        class Boom:
+            def __array__(self, *a, **k):
+                raise RuntimeError("interrupted")
+        with pytest.raises(RuntimeError):
+            io.write_group(fd, "db/b.jpg", {"keypoints": np.zeros((3, 2)), "descriptors": Boom()})
+    assert io.list_h5_names(path) == ["db/a.jpg"]
+    with h5py.File(path, "r") as fd:
+        assert io.PARTIAL_GROUP not in fd
+
+
+def test_corrupt_h5_names_the_file(tmp_path):
+    path = tmp_path / "features.h5"
+    path.write_bytes(b"not an hdf5 file at all" * 10)
+    with pytest.raises(io.FormatError, match="features.h5"):
+        io.read_keypoints(path, "x")
+    with pytest.raises(FileNotFoundError, match="missing.h5"):
+        io.read_keypoints(tmp_path / "missing.h5", "x")
+
+
+def test_missing_name_in_h5(tmp_path):
+    path = tmp_path / "features.h5"
+    with h5py.File(path, "w") as fd:
+        io.write_group(fd, "a.jpg", {"keypoints": np.zeros((2, 2))})
+    with pytest.raises(KeyError, match="b.jpg.*features.h5"):
+        io.read_keypoints(path, "b.jpg")
+
+
+def test_poses_roundtrip_and_errors(tmp_path):
+    rng = np.random.default_rng(0)
+    poses = {f"q{i}.JPG": pose_matrix(look_at_rotation(*rng.uniform(-90, 90, 2)), rng.normal(size=3))
+             for i in range(5)}
+    io.write_poses(tmp_path / "r.txt", poses)
+    back = io.read_poses(tmp_path / "r.txt")
+    for k in poses:
+        np.testing.assert_allclose(back[k], poses[k], atol=1e-8)
+    (tmp_path / "bad.txt").write_text("q0.JPG 1 0 0\n")
+    with pytest.raises(io.FormatError, match=r"bad.txt:1"):
+        io.read_poses(tmp_path / "bad.txt")
+    (tmp_path / "pairs.txt").write_text("a b c\n")
+    with pytest.raises(io.FormatError, match=r"pairs.txt:1"):
+        io.parse_pairs(tmp_path / "pairs.txt")
+
+
+def test_intrinsics_roundtrip(tmp_path):
+    cams = {"query/iphone7/DUC1_IMG_0001.JPG": make_camera(4032, 3024, 3136.0)}
+    io.write_intrinsics(tmp_path / "q.txt", cams)
+    assert io.read_intrinsics(tmp_path / "q.txt") == cams
+
+
+def test_evaluate_counts_missing_as_failures(tmp_path):
+    R = look_at_rotation(10, 0)
+    gt = {"DUC1_IMG_0001.JPG": pose_matrix(R, [0, 0, 0]), "DUC1_IMG_0002.JPG": pose_matrix(R, [1, 0, 0]),
+          "DUC2_IMG_0001.JPG": pose_matrix(R, [0, 1, 0]), "DUC2_IMG_0002.JPG": pose_matrix(R, [0, 2, 0])}
+    est = {"DUC1_IMG_0001.JPG": pose_matrix(R, [0.1, 0, 0]),  # 10 cm
+           "DUC1_IMG_0002.JPG": pose_matrix(R, [1.4, 0, 0]),  # 40 cm
+           "DUC2_IMG_0001.JPG": pose_matrix(R, [3, 1, 0])}  # 3 m; DUC2_IMG_0002 missing
+    res = evaluate.evaluate(est, gt)
+    assert res["DUC1"]["recall"] == [50.0, 100.0, 100.0]
+    assert res["DUC2"]["recall"] == [0.0, 0.0, 50.0]
+    assert res["all"]["recall"] == [25.0, 50.0, 75.0]
+    assert res["DUC2"]["failures"] == 1
+    out = evaluate.write_json(tmp_path / "eval.json", "Baseline", res)
+    data = json.loads(out.read_text())
+    assert data["Baseline"]["DUC1"] == [50.0, 100.0, 100.0] and data["Baseline"]["all"] == [25.0, 50.0, 75.0]
+    evaluate.write_json(out, "VA", res)
+    assert set(json.loads(out.read_text())) == {"Baseline", "VA"}
+    table = evaluate.markdown_table({"Baseline": res})
+    assert "| Baseline | 50.0 / 100.0 / 100.0 | 0.0 / 0.0 / 50.0 | 25.0 / 50.0 / 75.0 |" in table
+
+
+def test_interpolate_xyz_bilinear_then_nearest():
+    xyz = np.arange(4 * 5 * 3, dtype=np.float64).reshape(4, 5, 3)
+    xyz[0, 0] = np.nan
+    pts, valid = interpolate_xyz(xyz, np.array([[1.5, 2.5], [0.2, 0.1], [3.0, 3.0]]))
+    np.testing.assert_allclose(pts[0], xyz[2:4, 1:3].reshape(-1, 3).mean(0))
+    assert not valid[1]  # nearest is the NaN pixel itself
+    pts, valid = interpolate_xyz(xyz, np.array([[0.4, 0.6]]))  # bilinear hits NaN, nearest is (0, 1)
+    assert valid[0]
+    np.testing.assert_allclose(pts[0], xyz[1, 0])
+
+
+def test_estimate_pose_recovers_truth():
+    rng = np.random.default_rng(1)
+    camera = make_camera(4032, 3024, 3136.0)
+    T = pose_matrix(look_at_rotation(37, 5), [0.3, -0.2, 1.0])
+    center = camera_center(T)
+    forward = T[2, :3]
+    pts = center + forward * rng.uniform(2, 8, (300, 1)) + rng.normal(0, 1.5, (300, 3))
+    uv, depth = project(pts, camera, T)
+    keep = (depth > 0) & (uv[:, 0] > 0) & (uv[:, 0] < 4031) & (uv[:, 1] > 0) & (uv[:, 1] < 3023)
+    uv, pts = uv[keep], pts[keep]
+    uv[:20] += rng.uniform(-500, 500, (20, 2))  # outliers
+    T_est, inliers = estimate_pose(uv, pts, camera, confs["inloc"])
+    dt, dr = pose_error(T_est, T)
+    assert dt < 1e-3 and dr < 1e-2 and inliers[20:].all()
+    assert estimate_pose(uv[:3], pts[:3], camera, confs["inloc"]) is None

@@ -1,0 +1,222 @@
+"""Extract local features into an hloc features.h5 (hloc's ``extract_features`` schema).
+
+One group per image name (path relative to ``image_dir``) with ``keypoints`` (N, 2) in the original
+image's pixels (hloc convention; ``keypoints.attrs['uncertainty']``), ``descriptors`` (D, N),
+``scores`` (N,), ``image_size`` (2,) = (width, height) int64, and, with a dense conf,
+``dense_descriptors`` (64, H'/8, W'/8) of the resized image. With ``as_half`` every float32 array is
+stored as float16, as hloc does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections.abc
+import glob
+import pprint
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import logger
+from .io import PARTIAL_GROUP, FormatError, clean_partial, list_h5_names, open_h5, write_group
+from .teachers import get_model
+
+confs = {
+    "xfeat": {
+        "output": "feats-xfeat-n4096-r1024",
+        "model": {"name": "xfeat", "max_keypoints": 4096, "detection_threshold": 0.05},
+        "preprocessing": {"grayscale": False, "resize_max": 1024},
+    },
+    # also stores the dense 1/8 descriptor map (the distillation target)
+    "xfeat-dense": {
+        "output": "feats-xfeat-dense-n4096-r1024",
+        "model": {"name": "xfeat", "max_keypoints": 4096, "detection_threshold": 0.05, "dense": True},
+        "preprocessing": {"grayscale": False, "resize_max": 1024},
+    },
+}
+
+DEFAULT_PREPROCESSING = {
+    "globs": ["*.jpg", "*.png", "*.jpeg", "*.JPG", "*.PNG"],
+    "grayscale": False,
+    "resize_max": None,
+    "resize_force": False,
+    "interpolation": "cv2_area",
+}
+
+
+def parse_image_list(image_list) -> list[str]:
+    """Names from a list (of str / Path) or a text file (first token of each line; '#' comments)."""
+    if isinstance(image_list, (str, Path)):
+        path = Path(image_list)
+        if not path.is_file():
+            raise FileNotFoundError(f"Image list not found: {path}")
+        names = [line.split()[0] for line in path.read_text().splitlines()
+                 if line.strip() and not line.strip().startswith("#")]
+        if not names:
+            raise FormatError(f"Image list {path} holds no image name")
+        return names
+    if isinstance(image_list, collections.abc.Iterable):
+        return [p.as_posix() if isinstance(p, Path) else str(p) for p in image_list]
+    raise TypeError(f"image_list must be a list of names or a text file, got {type(image_list).__name__}")
+
+
+def list_images(image_dir: Path, globs=DEFAULT_PREPROCESSING["globs"]) -> list[str]:
+    """Sorted names (relative posix paths) of the images under image_dir, recursively."""
+    image_dir = Path(image_dir)
+    if not image_dir.is_dir():
+        raise FileNotFoundError(f"Image directory not found: {image_dir}")
+    paths = {p for g in globs for p in glob.glob(str(image_dir / "**" / g), recursive=True)}
+    if not paths:
+        raise FileNotFoundError(f"No image ({', '.join(globs)}) found in {image_dir}")
+    return sorted(Path(p).relative_to(image_dir).as_posix() for p in paths)
+
+
+def image_names(image_dir: Path, image_list=None, globs=DEFAULT_PREPROCESSING["globs"]) -> list[str]:
+    """The names to process; every listed image must exist under image_dir."""
+    if image_list is None:
+        return list_images(image_dir, globs)
+    names = list(dict.fromkeys(parse_image_list(image_list)))
+    missing = [n for n in names if not (Path(image_dir) / n).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} listed image(s) not found in {image_dir}, e.g. "
+                                f"{Path(image_dir) / missing[0]}")
+    return names
+
+
+def read_image(path: Path, grayscale: bool = False) -> np.ndarray:
+    """Image (H, W, 3) RGB or (H, W) uint8, EXIF orientation ignored (as hloc)."""
+    mode = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
+    image = cv2.imread(str(path), mode | cv2.IMREAD_IGNORE_ORIENTATION)
+    if image is None:
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"Image not found: {path}")
+        raise FormatError(f"Cannot read image {path} (corrupt or not an image)")
+    return image if grayscale else image[:, :, ::-1]
+
+
+def resize_image(image: np.ndarray, size: tuple[int, int], interp: str = "cv2_area") -> np.ndarray:
+    """Resize to size (w, h); INTER_AREA falls back to INTER_LINEAR when enlarging."""
+    if not interp.startswith("cv2_"):
+        raise ValueError(f"Unknown interpolation {interp!r} (expected cv2_area, cv2_linear, ...)")
+    flag = getattr(cv2, "INTER_" + interp[4:].upper())
+    h, w = image.shape[:2]
+    if flag == cv2.INTER_AREA and (w < size[0] or h < size[1]):
+        flag = cv2.INTER_LINEAR
+    return cv2.resize(image, size, interpolation=flag)
+
+
+def load_image(path: Path, preprocessing: dict) -> dict:
+    """``image`` (C, H, W) float32 in [0, 1], resized as the conf says, and ``original_size`` (w, h) int64."""
+    conf = {**DEFAULT_PREPROCESSING, **preprocessing}
+    image = read_image(path, conf["grayscale"]).astype(np.float32)
+    size = image.shape[:2][::-1]
+    if conf["resize_max"] and (conf["resize_force"] or max(size) > conf["resize_max"]):
+        scale = conf["resize_max"] / max(size)
+        image = resize_image(image, tuple(int(round(x * scale)) for x in size), conf["interpolation"])
+    image = image[None] if conf["grayscale"] else image.transpose(2, 0, 1)
+    return {"image": np.ascontiguousarray(image) / 255.0, "original_size": np.array(size, dtype=np.int64)}
+
+
+def prefetch(fn, items: Iterable, lookahead: int = 2) -> Iterator:
+    """fn(item) for each item, computed ``lookahead`` items ahead in a thread."""
+    items = list(items)
+    with ThreadPoolExecutor(1) as pool:
+        futures = [pool.submit(fn, it) for it in items[:lookahead]]
+        for i in range(len(items)):
+            if i + lookahead < len(items):
+                futures.append(pool.submit(fn, items[i + lookahead]))
+            yield futures[i].result()
+            futures[i] = None
+
+
+def to_original(pred: dict, image_shape, original_size: np.ndarray) -> tuple[dict, float]:
+    """Rescale keypoints (N, 2) of the resized image to the original with ``(kp + 0.5) * s - 0.5``;
+    returns the prediction and the keypoint uncertainty at the original resolution."""
+    size = np.array(image_shape[-2:][::-1])
+    scales = (original_size / size).astype(np.float32)
+    if "keypoints" in pred:
+        pred["keypoints"] = (pred["keypoints"] + 0.5) * scales[None] - 0.5
+    if "scales" in pred:
+        pred["scales"] *= scales.mean()
+    return pred, scales.mean()
+
+
+def write_features(fd, name: str, pred: dict, uncertainty=None):
+    """Write one image's group atomically, with ``keypoints.attrs['uncertainty']``."""
+    tmp = f"{PARTIAL_GROUP}/{uuid.uuid4().hex}"
+    write_group(fd, tmp, pred)
+    if uncertainty is not None and "keypoints" in pred:
+        fd[tmp]["keypoints"].attrs["uncertainty"] = uncertainty
+    if name in fd:
+        del fd[name]
+    fd.move(tmp, name)
+    if PARTIAL_GROUP in fd and len(fd[PARTIAL_GROUP]) == 0:
+        del fd[PARTIAL_GROUP]
+
+
+def half(pred: dict) -> dict:
+    """float32 arrays to float16 (hloc's as_half)."""
+    return {k: v.astype(np.float16) if v.dtype == np.float32 else v for k, v in pred.items()}
+
+
+@torch.no_grad()
+def main(conf: dict, image_dir: Path, export_dir: Path | None = None, as_half: bool = True,
+         image_list=None, feature_path: Path | None = None, overwrite: bool = False) -> Path:
+    """Extract features of the images in image_dir (or those of image_list) into feature_path
+    (default ``export_dir / (conf['output'] + '.h5')``); names already there are skipped unless overwrite."""
+    logger.info(f"Extracting local features with configuration:\n{pprint.pformat(conf)}")
+    image_dir = Path(image_dir)
+    preprocessing = {**DEFAULT_PREPROCESSING, **conf.get("preprocessing", {})}
+    names = image_names(image_dir, image_list, preprocessing["globs"])
+    if feature_path is None:
+        if export_dir is None:
+            raise ValueError("Give either export_dir or feature_path")
+        feature_path = Path(export_dir, conf["output"] + ".h5")
+    feature_path = Path(feature_path)
+    feature_path.parent.mkdir(parents=True, exist_ok=True)
+    if feature_path.exists():
+        with open_h5(feature_path, "a", what="features file") as fd:
+            clean_partial(fd)
+        if not overwrite:
+            skip = set(list_h5_names(feature_path))
+            names = [n for n in names if n not in skip]
+    if not names:
+        logger.info("Skipping the extraction: every image is already in %s.", feature_path)
+        return feature_path
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    model = get_model(conf["model"]["name"])(conf["model"]).eval().to(device)
+    noise = getattr(model, "detection_noise", 1)
+
+    loader = prefetch(lambda n: load_image(image_dir / n, preprocessing), names)
+    for name, data in zip(names, tqdm(loader, total=len(names))):
+        image = torch.from_numpy(data["image"])[None].to(device)
+        pred = {k: v[0].cpu().numpy() for k, v in model({"image": image}).items()}
+        pred, scale = to_original(pred, image.shape, data["original_size"])
+        pred["image_size"] = data["original_size"]
+        if as_half:
+            pred = half(pred)
+        with open_h5(feature_path, "a", what="features file") as fd:
+            write_features(fd, name, pred, noise * scale if "keypoints" in pred else None)
+    logger.info("Finished exporting features to %s.", feature_path)
+    return feature_path
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--image_dir", type=Path, required=True)
+    parser.add_argument("--export_dir", type=Path)
+    parser.add_argument("--conf", type=str, default="xfeat", choices=list(confs))
+    parser.add_argument("--as_half", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--image_list", type=Path)
+    parser.add_argument("--feature_path", type=Path)
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args()
+    main(confs[args.conf], args.image_dir, args.export_dir, args.as_half, args.image_list, args.feature_path,
+         args.overwrite)

@@ -1,0 +1,151 @@
+"""Match local features of image pairs into an hloc matches.h5 (hloc's ``match_features``).
+
+One group per ``names_to_pair(q, r)`` with ``matches0`` (N_q,) int16 (-1 = unmatched) and
+``matching_scores0`` (N_q,) float16. A pair already stored in either order is skipped unless
+overwrite, and a pair listed in both orders is matched once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pprint
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import logger
+from .io import clean_partial, find_pair, names_to_pair, names_to_pair_old, open_h5, parse_pairs, write_group
+from .teachers import get_model
+
+confs = {
+    "NN-mutual": {
+        "output": "matches-NN-mutual",
+        "model": {"name": "nearest_neighbor", "do_mutual_check": True},
+    },
+    "NN-ratio": {
+        "output": "matches-NN-mutual-ratio.8",
+        "model": {"name": "nearest_neighbor", "do_mutual_check": True, "ratio_threshold": 0.8},
+    },
+    "lighterglue": {
+        "output": "matches-xfeat-lighterglue",
+        "model": {"name": "lighterglue", "filter_threshold": 0.1},
+    },
+}
+
+FEATURE_KEYS = ("keypoints", "descriptors", "scores", "image_size")
+
+
+def unique_new_pairs(pairs: list[tuple[str, str]], match_path: Path | None = None) -> list[tuple[str, str]]:
+    """Pairs in file order without repeats (either order), minus those already in match_path."""
+    seen, unique = set(), []
+    for a, b in pairs:
+        if (a, b) not in seen and (b, a) not in seen:
+            seen.add((a, b))
+            unique.append((a, b))
+    if match_path is None or not Path(match_path).exists():
+        return unique
+    todo = []
+    with open_h5(match_path, what="matches file") as fd:
+        for a, b in unique:
+            try:
+                find_pair(fd, a, b)
+            except KeyError:
+                todo.append((a, b))
+    return todo
+
+
+def check_names(pairs, path_q: Path, path_r: Path):
+    """Every query name is in path_q and every reference name in path_r, else a KeyError naming both."""
+    for path, names in ((path_q, {a for a, _ in pairs}), (path_r, {b for _, b in pairs})):
+        with open_h5(path, what="features file") as fd:
+            missing = sorted(n for n in names if n not in fd)
+            lacking = sorted(n for n in names if n in fd and not {"keypoints", "descriptors"} <= set(fd[n]))
+        if missing:
+            raise KeyError(f"Image {missing[0]!r} of the pairs is not in features file {path}"
+                           + (f" ({len(missing) - 1} more missing)" if len(missing) > 1 else ""))
+        if lacking:
+            raise KeyError(f"Image {lacking[0]!r} has no keypoints or descriptors in features file {path}")
+
+
+def _read(fd: h5py.File, name: str, i: int) -> dict:
+    grp = fd[name]
+    data = {f"{k}{i}": torch.from_numpy(grp[k][()].astype(np.float32))[None] for k in FEATURE_KEYS if k in grp}
+    return data
+
+
+@torch.no_grad()
+def match_from_paths(conf: dict, pairs_path: Path, match_path: Path, feature_path_q: Path,
+                     feature_path_ref: Path, overwrite: bool = False) -> Path:
+    """Match every pair of pairs_path with the features of feature_path_q / feature_path_ref."""
+    logger.info(f"Matching local features with configuration:\n{pprint.pformat(conf)}")
+    pairs = parse_pairs(pairs_path)
+    if not pairs:
+        raise ValueError(f"Pairs file {pairs_path} holds no pair")
+    for path in (feature_path_q, feature_path_ref):
+        open_h5(path, what="features file").close()
+    check_names(pairs, Path(feature_path_q), Path(feature_path_ref))
+    match_path = Path(match_path)
+    match_path.parent.mkdir(parents=True, exist_ok=True)
+    if match_path.exists():
+        with open_h5(match_path, "a", what="matches file") as fd:
+            clean_partial(fd)
+    pairs = unique_new_pairs(pairs, None if overwrite else match_path)
+    if not pairs:
+        logger.info("Skipping the matching: every pair is already in %s.", match_path)
+        return match_path
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    model = get_model(conf["model"]["name"])(conf["model"]).eval().to(device)
+    with open_h5(feature_path_q, what="features file") as fq, open_h5(feature_path_ref, what="features file") as fr:
+        for q, r in tqdm(pairs, smoothing=0.1):
+            data = {k: v.to(device) for k, v in {**_read(fq, q, 0), **_read(fr, r, 1)}.items()}
+            pred = model(data)
+            out = {"matches0": pred["matches0"][0].cpu().short().numpy()}
+            if "matching_scores0" in pred:
+                out["matching_scores0"] = pred["matching_scores0"][0].cpu().half().numpy()
+            with open_h5(match_path, "a", what="matches file") as fd:
+                if overwrite:  # a copy stored the other way round or under the old key would shadow it
+                    for key in (names_to_pair(r, q), names_to_pair_old(q, r), names_to_pair_old(r, q)):
+                        if key in fd and key != names_to_pair(q, r):
+                            del fd[key]
+                write_group(fd, names_to_pair(q, r), out)
+    logger.info("Finished exporting matches to %s.", match_path)
+    return match_path
+
+
+def main(conf: dict, pairs: Path, features, export_dir: Path | None = None, matches: Path | None = None,
+         features_ref: Path | None = None, overwrite: bool = False) -> Path:
+    """hloc's interface: ``features`` is a file path (then ``matches`` is required) or a name of
+    ``export_dir / (features + '.h5')`` (then ``matches`` defaults to
+    ``export_dir / f'{features}_{conf["output"]}_{pairs.stem}.h5'``)."""
+    pairs = Path(pairs)
+    if isinstance(features, Path) or Path(features).exists():
+        features_q = Path(features)
+        if matches is None:
+            raise ValueError("Either provide both features and matches as Path or both as names.")
+    else:
+        if export_dir is None:
+            raise ValueError(f"Provide an export_dir if features is not a file path: {features}.")
+        features_q = Path(export_dir, features + ".h5")
+        if matches is None:
+            matches = Path(export_dir, f'{features}_{conf["output"]}_{pairs.stem}.h5')
+    features_ref = features_q if features_ref is None else Path(features_ref)
+    match_from_paths(conf, pairs, Path(matches), features_q, features_ref, overwrite)
+    return Path(matches)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pairs", type=Path, required=True)
+    parser.add_argument("--export_dir", type=Path)
+    parser.add_argument("--features", type=str, default="feats-xfeat-n4096-r1024")
+    parser.add_argument("--matches", type=Path)
+    parser.add_argument("--features_ref", type=Path)
+    parser.add_argument("--conf", type=str, default="NN-mutual", choices=list(confs))
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args()
+    main(confs[args.conf], args.pairs, args.features, args.export_dir, args.matches, args.features_ref,
+         args.overwrite)

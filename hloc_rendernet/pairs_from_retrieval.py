@@ -1,0 +1,104 @@
+"""Retrieval pairs from global descriptors (hloc's ``pairs_from_retrieval``).
+
+Each query is paired with its ``num_matched`` most similar database images by cosine similarity of
+``global_descriptor``, never with itself and, as in hloc, never below ``min_score`` (0). Output: a
+pairs text file, ``query db`` per line, best first for each query.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import logger
+from .extract_features import parse_image_list
+from .io import list_h5_names, open_h5, write_pairs
+
+
+def parse_names(prefix, names, names_all: list[str], what: str) -> list[str]:
+    """Names by prefix (str or several), by list / list file, or all of names_all."""
+    if prefix is not None:
+        prefix = (prefix,) if isinstance(prefix, str) else tuple(prefix)
+        selected = [n for n in names_all if n.startswith(prefix)]
+        if not selected:
+            raise ValueError(f"No {what} name starts with {prefix}")
+        return selected
+    if names is not None:
+        return parse_image_list(names)
+    return list(names_all)
+
+
+def read_descriptors(names: list[str], paths: list[Path], name2file: dict[str, int]) -> torch.Tensor:
+    """Global descriptors (len(names), D) float32 read from the file holding each name."""
+    missing = [n for n in names if n not in name2file]
+    if missing:
+        raise KeyError(f"{len(missing)} name(s) have no global descriptor in {[str(p) for p in paths]}, "
+                       f"e.g. {missing[0]!r}")
+    desc = [None] * len(names)
+    for f, path in enumerate(paths):
+        idx = [i for i, n in enumerate(names) if name2file[n] == f]
+        if idx:
+            with open_h5(path, what="global features file") as fd:
+                for i in idx:
+                    if "global_descriptor" not in fd[names[i]]:
+                        raise KeyError(f"{path}: group {names[i]!r} has no 'global_descriptor'")
+                    desc[i] = fd[names[i]]["global_descriptor"][()]
+    dims = {d.shape for d in desc}
+    if len(dims) > 1:
+        raise ValueError(f"Global descriptors of different shapes {sorted(dims)} in {[str(p) for p in paths]}")
+    return torch.from_numpy(np.stack(desc).astype(np.float32))
+
+
+def top_pairs(sim: torch.Tensor, invalid: torch.Tensor, k: int, min_score: float | None = 0.0):
+    """Indices (i, j) of the k best valid columns j of each row i of sim (Q, N), best first."""
+    sim = sim.masked_fill(invalid, float("-inf"))
+    if min_score is not None:
+        sim = sim.masked_fill(sim < min_score, float("-inf"))
+    values, idx = sim.topk(min(k, sim.shape[1]), dim=1)
+    rows, cols = torch.nonzero(values.isfinite(), as_tuple=True)
+    return list(zip(rows.tolist(), idx[rows, cols].tolist()))
+
+
+def main(descriptors: Path, output: Path, num_matched: int, query_prefix=None, query_list=None,
+         db_prefix=None, db_list=None, db_descriptors=None, min_score: float | None = 0.0) -> Path:
+    """Write the retrieval pairs of the queries (in ``descriptors``) against the database
+    (in ``db_descriptors``: one file or several, default ``descriptors``) to output."""
+    logger.info("Extracting image pairs from a retrieval database.")
+    if db_descriptors is None:
+        db_descriptors = descriptors
+    db_paths = [Path(db_descriptors)] if isinstance(db_descriptors, (str, Path)) else [Path(p) for p in db_descriptors]
+    name2db = {n: i for i, p in enumerate(db_paths) for n in list_h5_names(p)}
+    query_names_h5 = list_h5_names(descriptors)
+
+    db_names = parse_names(db_prefix, db_list, list(name2db), "database")
+    if not db_names:
+        raise ValueError("Could not find any database image.")
+    query_names = parse_names(query_prefix, query_list, query_names_h5, "query")
+    if not query_names:
+        raise ValueError("Could not find any query image.")
+
+    db_desc = read_descriptors(db_names, db_paths, name2db)
+    query_desc = read_descriptors(query_names, [Path(descriptors)], {n: 0 for n in query_names_h5})
+    sim = torch.nn.functional.normalize(query_desc, dim=1) @ torch.nn.functional.normalize(db_desc, dim=1).T
+    self_pair = torch.from_numpy(np.array(query_names)[:, None] == np.array(db_names)[None])
+    pairs = [(query_names[i], db_names[j]) for i, j in top_pairs(sim, self_pair, num_matched, min_score)]
+    logger.info(f"Found {len(pairs)} pairs.")
+    write_pairs(output, pairs)
+    return Path(output)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--descriptors", type=Path, required=True)
+    parser.add_argument("--output", type=Path, required=True)
+    parser.add_argument("--num_matched", type=int, required=True)
+    parser.add_argument("--query_prefix", type=str, nargs="+")
+    parser.add_argument("--query_list", type=Path)
+    parser.add_argument("--db_prefix", type=str, nargs="+")
+    parser.add_argument("--db_list", type=Path)
+    parser.add_argument("--db_descriptors", type=Path, nargs="+")
+    args = parser.parse_args()
+    main(**args.__dict__)

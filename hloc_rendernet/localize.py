@@ -89,11 +89,11 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: dict, conf
     return T, np.asarray(ret["inlier_mask"], bool)
 
 
-def correspondences_from_retrieved(query: str, retrieved: list[str], get_view, feature_file, match_file,
+def correspondences_from_retrieved(query: str, retrieved: list[str], world_xyz, feature_file, match_file,
                                    skip_matches: int, query_keypoints: np.ndarray):
     """Pool 2D-3D correspondences of a query over its retrieved views.
 
-    get_view: name -> View with per-pixel world 3D. Returns (points2d (N,2), points3d (N,3),
+    world_xyz: name -> per-pixel world 3D (H, W, 3) of a database view, read on demand. Returns (points2d (N,2), points3d (N,3),
     source index (N,), per-view log list).
     """
     p2d, p3d, source, per_view = [], [], [], []
@@ -116,7 +116,7 @@ def correspondences_from_retrieved(query: str, retrieved: list[str], get_view, f
         if name not in feature_file:
             raise KeyError(f"retrieved image {name!r} is not in features file {feature_file.filename}")
         kp_db = feature_file[name]["keypoints"][()].astype(np.float64)
-        xyz, valid = interpolate_xyz(get_view(name).world_xyz(), kp_db[idx_db])
+        xyz, valid = interpolate_xyz(world_xyz(name), kp_db[idx_db])
         entry.update(used=True, with_3d=int(valid.sum()))
         p2d.append(query_keypoints[idx_q[valid]])
         p3d.append(xyz[valid])
@@ -126,7 +126,7 @@ def correspondences_from_retrieved(query: str, retrieved: list[str], get_view, f
     return np.concatenate(p2d), np.concatenate(p3d), np.concatenate(source), per_view
 
 
-def localize_query(query: str, camera: dict, retrieved: list[str], get_view, feature_file, match_file,
+def localize_query(query: str, camera: dict, retrieved: list[str], world_xyz, feature_file, match_file,
                    conf: dict) -> dict:
     """Localize one query; returns its log entry (with 'cam_from_world' 4 x 4 on success)."""
     start = time.perf_counter()
@@ -134,7 +134,7 @@ def localize_query(query: str, camera: dict, retrieved: list[str], get_view, fea
         raise KeyError(f"query {query!r} is not in features file {feature_file.filename}")
     kpq = feature_file[query]["keypoints"][()].astype(np.float64)
     p2d, p3d, source, per_view = correspondences_from_retrieved(
-        query, retrieved, get_view, feature_file, match_file, conf["skip_matches"], kpq)
+        query, retrieved, world_xyz, feature_file, match_file, conf["skip_matches"], kpq)
     log = {"retrieved": per_view, "num_matches": int(sum(v["matches"] for v in per_view)),
            "num_correspondences": int(len(p2d)), "camera": camera}
     ret = estimate_pose(p2d, p3d, camera, conf)
@@ -153,7 +153,11 @@ def localize_query(query: str, camera: dict, retrieved: list[str], get_view, fea
 
 def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, results: Path,
          skip_matches: int | None = None, conf: dict | None = None, dataset=None) -> Path:
-    """Localize every query of a pairs file; writes ``results`` and ``{results}_logs.json``."""
+    """Localize every query of a pairs file; writes ``results`` and ``{results}_logs.json``.
+
+    dataset: anything with ``query_camera(name)``, ``world_xyz(name)`` (per-pixel world 3D of a
+    database view) and ``database_view(name)``; an InLocDataset of ``dataset_dir`` by default.
+    """
     conf = {**confs["inloc"], **(conf or {})}
     if skip_matches is not None:
         conf["skip_matches"] = skip_matches
@@ -167,8 +171,8 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
                        "conf": conf, "loc": {}}
     with open_h5(features, what="features file") as feature_file, open_h5(matches, what="matches file") as match_file:
         for query, retrieved in tqdm(retrieval_dict.items(), desc="localize"):
-            camera = dataset.query_view(query).camera
-            log = localize_query(query, camera, retrieved, dataset.database_view, feature_file, match_file, conf)
+            camera = dataset.query_camera(query)
+            log = localize_query(query, camera, retrieved, dataset.world_xyz, feature_file, match_file, conf)
             name = query.split("/")[-1]  # visuallocalization.net takes the basename, as localize_inloc writes
             T = log.pop("cam_from_world", None)
             if T is not None:

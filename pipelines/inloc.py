@@ -10,6 +10,7 @@ otherwise a results file for visuallocalization.net.
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 from hloc_rendernet import (evaluate, extract_features, extract_global, localize, logger, match_features,
@@ -36,8 +37,13 @@ def find_gt(dataset_dir: Path, gt: Path | None) -> Path | None:
 
 def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = DEFAULTS["local"],
         global_: str = DEFAULTS["global"], matcher: str = DEFAULTS["matcher"],
-        num_retrieved: int = DEFAULTS["num_retrieved"], row: str = "Baseline") -> dict | None:
-    """Run the baseline; returns the evaluation (None without ground truth)."""
+        num_retrieved: int = DEFAULTS["num_retrieved"], resize_max: int | None = None,
+        row: str = "Baseline") -> dict | None:
+    """Run the baseline; returns the evaluation (None without ground truth).
+
+    resize_max: override the local features' resize (images larger than this are downscaled);
+    choose it so that the queries' focal length in pixels is close to the database images'.
+    """
     dataset_dir, outputs = Path(dataset_dir), Path(outputs)
     outputs.mkdir(parents=True, exist_ok=True)
     dataset = InLocDataset(dataset_dir, cache_dir=outputs)
@@ -45,7 +51,11 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = D
     logger.info("%d database images, %d queries in %s.", len(db_names), len(query_names), dataset_dir)
     gt = find_gt(dataset_dir, gt)
 
-    features = extract_features.main(extract_features.confs[local], dataset_dir, outputs,
+    local_conf = extract_features.confs[local]
+    if resize_max is not None:
+        local_conf = {**local_conf, "output": re.sub(r"-r\d+$", "", local_conf["output"]) + f"-r{resize_max}",
+                      "preprocessing": {**local_conf["preprocessing"], "resize_max": resize_max}}
+    features = extract_features.main(local_conf, dataset_dir, outputs,
                                      image_list=query_names + db_names)
     global_feats = extract_global.main(extract_global.confs[global_], dataset_dir, outputs,
                                        db_list=db_names, query_list=query_names, local_features=features)
@@ -69,6 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser, outputs_required: bool = True
     parser.add_argument("--global", dest="global_", default=DEFAULTS["global"], choices=sorted(extract_global.confs))
     parser.add_argument("--matcher", default=DEFAULTS["matcher"], choices=sorted(match_features.confs))
     parser.add_argument("--num_retrieved", type=int, default=DEFAULTS["num_retrieved"])
+    parser.add_argument("--resize_max", type=int, help="override the local features' resize_max")
     return parser
 
 
@@ -77,4 +88,5 @@ if __name__ == "__main__":
     parser.add_argument("--dataset", type=Path, required=True, help="InLoc-layout dataset root")
     parser.add_argument("--gt", type=Path, help="ground-truth poses (default: DATASET/query_poses.txt if present)")
     args = add_arguments(parser).parse_args()
-    run(args.dataset, args.outputs, args.gt, args.local, args.global_, args.matcher, args.num_retrieved)
+    run(args.dataset, args.outputs, args.gt, args.local, args.global_, args.matcher, args.num_retrieved,
+        args.resize_max)

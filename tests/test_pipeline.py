@@ -1,0 +1,99 @@
+"""The whole baseline chain on the `tiny` preset: files in hloc's formats, localization, errors."""
+
+import json
+import shutil
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from hloc_rendernet import evaluate, extract_features, io, localize, match_features
+from hloc_rendernet.datasets import synthetic
+from hloc_rendernet.datasets.inloc import InLocDataset
+from hloc_rendernet.geometry import pose_error
+from pipelines import inloc as inloc_pipeline
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return synthetic.main(tmp_path_factory.mktemp("tiny") / "dataset", preset="tiny", seed=3)
+
+
+@pytest.fixture(scope="module")
+def baseline(tiny, tmp_path_factory):
+    outputs = tmp_path_factory.mktemp("outputs")
+    res = inloc_pipeline.run(tiny, outputs, num_retrieved=5)
+    return outputs, res
+
+
+def test_pipeline_writes_hloc_files_and_eval(baseline, tiny):
+    outputs, res = baseline
+    data = json.loads((outputs / "eval.json").read_text())
+    assert set(data["Baseline"]) >= {"DUC1", "DUC2", "all"}
+    assert all(len(data["Baseline"][k]) == 3 for k in ("DUC1", "DUC2", "all"))
+    dataset = InLocDataset(tiny)
+    features = next(outputs.glob("feats-*.h5"))
+    names = io.list_h5_names(features)
+    assert set(names) == set(dataset.database_names() + dataset.query_names())
+    with h5py.File(features, "r") as fd:
+        grp = fd[names[0]]
+        assert grp["keypoints"].ndim == 2 and grp["keypoints"].shape[1] == 2
+        assert grp["descriptors"].shape == (64, grp["keypoints"].shape[0])
+        assert grp["scores"].shape == (grp["keypoints"].shape[0],)
+        assert grp["image_size"].shape == (2,)
+    logs = json.loads(next(outputs.glob("*_baseline.txt_logs.json")).read_text())
+    assert set(logs["loc"]) == set(dataset.query_names())
+    assert res["all"]["num_queries"] == len(dataset.query_names())
+
+
+def test_query_at_a_cutout_pose_is_localized(tiny, tmp_path):
+    """A database cutout used as a query comes out at its own pose (5 cm, 1 deg)."""
+    src = InLocDataset(tiny)
+    db_name = [n for n in src.database_names() if n.endswith("_0.jpg")][3]
+    camera, T_true, _ = src.cutout_pose(db_name)
+    # A dataset whose only query is that cutout (the database is shared by a symlink-free copy).
+    root = tmp_path / "ds"
+    shutil.copytree(tiny / "database", root / "database")
+    (root / "query" / "iphone7").mkdir(parents=True)
+    query = "query/iphone7/DUC1_IMG_9999.JPG"
+    cv2.imwrite(str(root / query), cv2.imread(str(tiny / db_name)))
+    io.write_intrinsics(root / "queries_with_intrinsics.txt", {query: camera})
+    io.write_poses(root / "query_poses.txt", {query.split("/")[-1]: T_true})
+    res = inloc_pipeline.run(root, tmp_path / "out", num_retrieved=3)
+    results = io.read_poses(next((tmp_path / "out").glob("*_baseline.txt")))
+    dt, dr = pose_error(results["DUC1_IMG_9999.JPG"], T_true)
+    assert dt < 0.05 and dr < 1.0, (dt, dr)
+    assert res["all"]["recall"][0] == 100.0
+
+
+def test_query_without_matches_is_logged_as_failed(tiny, baseline, tmp_path):
+    outputs, _ = baseline
+    features = next(outputs.glob("feats-*.h5"))
+    dataset = InLocDataset(tiny)
+    query, db = dataset.query_names()[0], dataset.database_names()[:2]
+    pairs = tmp_path / "pairs.txt"
+    io.write_pairs(pairs, [(query, r) for r in db])
+    matches = tmp_path / "matches.h5"
+    num_kp = io.read_keypoints(features, query).shape[0]
+    with h5py.File(matches, "w") as fd:  # an empty match set for each pair
+        for r in db:
+            io.write_group(fd, io.names_to_pair(query, r), {"matches0": -np.ones(num_kp, np.int16),
+                                                            "matching_scores0": np.zeros(num_kp, np.float16)})
+    results = localize.main(tiny, pairs, features, matches, tmp_path / "results.txt", dataset=dataset)
+    logs = json.loads((tmp_path / "results.txt_logs.json").read_text())
+    assert logs["loc"][query]["success"] is False and "no usable matches" in logs["loc"][query]["reason"]
+    assert io.read_poses(results) == {}
+    res = evaluate.evaluate(io.read_poses(results), io.read_poses(tiny / "query_poses.txt"))
+    assert res["all"]["failures"] == len(dataset.query_names())
+
+
+def test_unknown_names_give_clear_errors(tiny, baseline, tmp_path):
+    outputs, _ = baseline
+    features = next(outputs.glob("feats-*.h5"))
+    pairs = tmp_path / "pairs.txt"
+    io.write_pairs(pairs, [("query/iphone7/NOPE.JPG", InLocDataset(tiny).database_names()[0])])
+    with pytest.raises(KeyError, match="NOPE.JPG"):
+        match_features.main(match_features.confs["NN-mutual"], pairs, features, matches=tmp_path / "m.h5")
+    with pytest.raises(FileNotFoundError, match="does-not-exist"):
+        extract_features.main(extract_features.confs["xfeat"], tmp_path / "does-not-exist", tmp_path)

@@ -18,6 +18,7 @@ from hloc_rendernet.datasets import synthetic
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.evaluate import floor_of
 from hloc_rendernet.io import parse_retrieval
+from pipelines.synthetic import SETTINGS
 
 KS = (1, 5, 10, 20, 40)
 
@@ -45,11 +46,12 @@ def recall_at_k(retrieval: dict[str, list[str]], right: dict[str, set[str]], que
             for g, firsts in sorted(groups.items(), key=lambda kv: (kv[0] == "all", kv[0]))}
 
 
-def main(dataset_dir: Path, outputs: Path, global_confs=("gem", "vlad"), min_overlap: float = 0.2):
+def main(dataset_dir: Path, outputs: Path, global_confs=("gem", "vlad"), min_overlap: float = 0.2,
+         resize_max: int | None = None):
     dataset = InLocDataset(dataset_dir)
     db, queries = dataset.database_names(), dataset.query_names()
-    features = extract_features.main(extract_features.confs["xfeat"], dataset_dir, outputs,
-                                     image_list=queries + db)
+    local_conf = extract_features.with_resize_max(extract_features.confs["xfeat"], resize_max)
+    features = extract_features.main(local_conf, dataset_dir, outputs, image_list=queries + db)
     right = read_overlaps(dataset_dir / "query_overlaps.txt", min_overlap)
     rows = {}
     for name in global_confs:
@@ -79,4 +81,4 @@ if __name__ == "__main__":
     args = parser.parse_args()
     data = args.data or args.outputs / "dataset"
     synthetic.main(data, preset=args.preset, seed=args.seed)
-    main(data, args.outputs, min_overlap=args.min_overlap)
+    main(data, args.outputs, min_overlap=args.min_overlap, resize_max=SETTINGS[args.preset]["resize_max"])

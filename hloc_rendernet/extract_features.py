@@ -13,6 +13,7 @@ import argparse
 import collections.abc
 import glob
 import pprint
+import re
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -40,6 +41,14 @@ confs = {
         "preprocessing": {"grayscale": False, "resize_max": 1024},
     },
 }
+
+def with_resize_max(conf: dict, resize_max: int | None) -> dict:
+    """A copy of conf with another resize_max (and the output name that says so)."""
+    if resize_max is None:
+        return conf
+    return {**conf, "output": re.sub(r"-r\d+$", "", conf["output"]) + f"-r{resize_max}",
+            "preprocessing": {**conf["preprocessing"], "resize_max": resize_max}}
+
 
 DEFAULT_PREPROCESSING = {
     "globs": ["*.jpg", "*.png", "*.jpeg", "*.JPG", "*.PNG"],

@@ -10,7 +10,6 @@ otherwise a results file for visuallocalization.net.
 from __future__ import annotations
 
 import argparse
-import re
 from pathlib import Path
 
 from hloc_rendernet import (evaluate, extract_features, extract_global, localize, logger, match_features,
@@ -51,10 +50,7 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = D
     logger.info("%d database images, %d queries in %s.", len(db_names), len(query_names), dataset_dir)
     gt = find_gt(dataset_dir, gt)
 
-    local_conf = extract_features.confs[local]
-    if resize_max is not None:
-        local_conf = {**local_conf, "output": re.sub(r"-r\d+$", "", local_conf["output"]) + f"-r{resize_max}",
-                      "preprocessing": {**local_conf["preprocessing"], "resize_max": resize_max}}
+    local_conf = extract_features.with_resize_max(extract_features.confs[local], resize_max)
     features = extract_features.main(local_conf, dataset_dir, outputs,
                                      image_list=query_names + db_names)
     global_feats = extract_global.main(extract_global.confs[global_], dataset_dir, outputs,

@@ -97,3 +97,24 @@ def test_unknown_names_give_clear_errors(tiny, baseline, tmp_path):
         match_features.main(match_features.confs["NN-mutual"], pairs, features, matches=tmp_path / "m.h5")
     with pytest.raises(FileNotFoundError, match="does-not-exist"):
         extract_features.main(extract_features.confs["xfeat"], tmp_path / "does-not-exist", tmp_path)
+
+
+def test_inloc_reader_on_generated_data(tiny):
+    """The real-layout reader recovers each generated cutout's camera and pose from XYZcut alone."""
+    dataset = InLocDataset(tiny)
+    camera_true = synthetic.cutout_camera("tiny")
+    for floor in ("DUC1", "DUC2"):
+        scene = synthetic.build_floor("tiny", 3, floor)
+        scan_id, world_from_scan = scene.scans[0]
+        for yaw, pitch in ((0, 0), (150, -30), (300, 30)):
+            name = synthetic.cutout_name(floor, scan_id, yaw, pitch)
+            camera, T, rmse = dataset.cutout_pose(name)
+            assert rmse < 1.0
+            np.testing.assert_allclose(camera["params"], camera_true["params"], atol=0.05)
+            dt, dr = pose_error(T, synthetic.cutout_pose(world_from_scan, yaw, pitch))
+            assert dt < 1e-3 and dr < 0.01, (name, dt, dr)
+            xyz = dataset.world_xyz(name)
+            _, xyz_true = synthetic.render_view(scene, camera_true, synthetic.cutout_pose(world_from_scan, yaw, pitch))
+            valid = np.isfinite(xyz_true).all(-1)
+            assert (np.isfinite(xyz).all(-1) == valid).all()
+            assert np.abs(xyz[valid] - xyz_true[valid]).max() < 1e-3

@@ -14,7 +14,6 @@ import collections.abc
 import glob
 import pprint
 import re
-import uuid
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -25,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .io import PARTIAL_GROUP, FormatError, clean_partial, list_h5_names, open_h5, write_group
+from .io import FormatError, clean_partial, list_h5_names, open_h5, write_group
 from .teachers import get_model
 
 confs = {
@@ -158,15 +157,8 @@ def to_original(pred: dict, image_shape, original_size: np.ndarray) -> tuple[dic
 
 def write_features(fd, name: str, pred: dict, uncertainty=None):
     """Write one image's group atomically, with ``keypoints.attrs['uncertainty']``."""
-    tmp = f"{PARTIAL_GROUP}/{uuid.uuid4().hex}"
-    write_group(fd, tmp, pred)
-    if uncertainty is not None and "keypoints" in pred:
-        fd[tmp]["keypoints"].attrs["uncertainty"] = uncertainty
-    if name in fd:
-        del fd[name]
-    fd.move(tmp, name)
-    if PARTIAL_GROUP in fd and len(fd[PARTIAL_GROUP]) == 0:
-        del fd[PARTIAL_GROUP]
+    with_uncertainty = uncertainty is not None and "keypoints" in pred
+    write_group(fd, name, pred, dataset_attrs={"keypoints": {"uncertainty": uncertainty}} if with_uncertainty else None)
 
 
 def half(pred: dict) -> dict:

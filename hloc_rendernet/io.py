@@ -65,8 +65,12 @@ def list_h5_names(path: Path) -> list[str]:
     return sorted(names)
 
 
-def write_group(fd: h5py.File, name: str, data: dict[str, np.ndarray], attrs: dict | None = None):
-    """Write datasets under group ``name`` atomically (replacing an existing group)."""
+def write_group(fd: h5py.File, name: str, data: dict[str, np.ndarray], attrs: dict | None = None,
+                dataset_attrs: dict[str, dict] | None = None):
+    """Write datasets under group ``name`` atomically (replacing an existing group).
+
+    attrs: attributes of the group; dataset_attrs: {dataset key: its attributes}.
+    """
     tmp = f"{PARTIAL_GROUP}/{uuid.uuid4().hex}"
     grp = fd.create_group(tmp)
     try:
@@ -74,6 +78,9 @@ def write_group(fd: h5py.File, name: str, data: dict[str, np.ndarray], attrs: di
             grp.create_dataset(key, data=value)
         for key, value in (attrs or {}).items():
             grp.attrs[key] = value
+        for key, key_attrs in (dataset_attrs or {}).items():
+            for attr, value in key_attrs.items():
+                grp[key].attrs[attr] = value
     except BaseException:
         del fd[tmp]
         raise

@@ -131,7 +131,7 @@ from ..geometry import (camera_center, camera_matrix, invert_pose, look_at_rotat
                         pose_matrix, scale_camera)
 from ..io import write_intrinsics, write_poses
 
-GENERATOR_VERSION = "2"
+GENERATOR_VERSION = "3"
 
 _COMMON = {
     "furniture_density": 0.10,
@@ -828,7 +828,8 @@ def _frustum_keep(Ds, starts, lo_r, hi_r) -> np.ndarray:
 def _slab_octant(D32, near, far):
     """Index of the nearest box hit (-1: none) by rays D32 (n, 3) from the origin, all with
     the same direction signs, against boxes whose near / far planes are near, far (K, 3)."""
-    inv = 1.0 / np.where(np.abs(D32) < 1e-12, np.copysign(np.float32(1e-12), D32), D32)
+    # A zero component counts as negative, as in the octant key (D > 0): same sign as near/far.
+    inv = 1.0 / np.where(np.abs(D32) < 1e-12, np.where(D32 > 0, np.float32(1e-12), np.float32(-1e-12)), D32)
     tn = np.multiply.outer(inv[:, 0], near[:, 0])
     tf = np.multiply.outer(inv[:, 0], far[:, 0])
     for a in (1, 2):

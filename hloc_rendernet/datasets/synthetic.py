@@ -206,7 +206,7 @@ PRESETS = {
                   "cutout_size": (512, 384),
                   "queries_per_floor": 30,
                   "query_render_size": (1008, 756),
-                  "query_min_scan_dist": 1.5,
+                  "query_min_scan_dist": 2.0,
                   "scannet_scenes": 4,
                   "scannet_frames": 60,
                   "scannet_rooms": 5,

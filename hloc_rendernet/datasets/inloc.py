@@ -56,7 +56,7 @@ IPHONE7_WIDTH = 4032.0
 MIN_VALID_PIXELS = 100  # fewer valid XYZcut pixels: the cutout pose is not recovered
 POSE_METHOD_VERSION = 1  # bump to invalidate cached poses when the recovery changes
 _DLT_SAMPLES = 5000
-_REFINE_SAMPLES = 10000
+_REFINE_SAMPLES = 3000
 _SIMPLE_MAX_EFFECT_PX = 0.2  # fx, fy merged into one f when that moves no pixel by more
 
 
@@ -243,7 +243,8 @@ def dlt_projection(X: np.ndarray, x: np.ndarray) -> np.ndarray:
     A[0::2, 8:12] = -xn[:, :1] * Xh
     A[1::2, 4:8] = Xh
     A[1::2, 8:12] = -xn[:, 1:] * Xh
-    Pn = np.linalg.svd(A, full_matrices=False)[2][-1].reshape(3, 4)
+    # Null vector from the 12 x 12 normal matrix: an SVD of the (2N x 12) A costs far more.
+    Pn = np.linalg.eigh(A.T @ A)[1][:, 0].reshape(3, 4)
     return np.linalg.inv(T2) @ Pn @ T3
 
 
@@ -293,6 +294,8 @@ def _robust_refine(params0, model, X, x, K_fixed=None):
     for _ in range(2):
         K, R, t = _unpack(res.x, model, K_fixed)
         err = np.linalg.norm(np.nan_to_num(reprojection_residuals(K, R, t, X, x), nan=1e6), axis=1)
+        if err.max() < 0.1:  # exact data (a generated cutout): no outlier to drop, nothing to gain
+            break
         inliers = err < max(1.0, 3 * np.median(err))
         if inliers.sum() < max(MIN_VALID_PIXELS // 2, 6):
             break

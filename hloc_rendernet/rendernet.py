@@ -413,7 +413,9 @@ def _plain(x, where: str = "value"):
     if isinstance(x, np.ndarray):
         return torch.from_numpy(np.ascontiguousarray(x))
     if isinstance(x, dict):
-        return {str(k): _plain(v, f"{where}[{k!r}]") for k, v in x.items()}
+        # int keys stay ints: an optimizer indexes its per-parameter state by int and silently
+        # ignores string keys (Adam would restart on resume)
+        return {(k if isinstance(k, int) else str(k)): _plain(v, f"{where}[{k!r}]") for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [_plain(v, f"{where}[{i}]") for i, v in enumerate(x)]
     raise TypeError(f"checkpoint {where}: {type(x).__name__} cannot be stored for torch.load(weights_only=True)")

@@ -1,0 +1,661 @@
+"""Virtual database: RenderNet features of virtual views, written into the real database's hloc files.
+
+    python -m hloc_rendernet.build_virtual_db --dataset DIR --features feats.h5 \\
+        --global_features global-feats.h5 --checkpoint ckpt.pt --outputs OUT \\
+        [--mode rendernet|projected|render_image] [--poses FILE] [--overwrite]
+
+For every valid virtual view (:func:`virtual_views.sample_poses` + :func:`virtual_views.filter_valid`, or
+the views of a poses file): choose nearby real database views as sources (:func:`render.select_sources`,
+re-ranked by centre distance + ``angle_weight * (1 - cos)`` of the optical axes), render I_p, F_p and the
+projected keypoints (:func:`render.render`), run RenderNet_G / RenderNet_L, and write
+
+- ``features.h5`` (the real database's file, in place): group ``virtual/...`` with ``keypoints`` (the
+  projected keypoints, hloc's pixel convention), ``descriptors`` (D, N) (RenderNet_L's dense map sampled at
+  them with the teacher's sampler), ``scores`` (the source keypoints' scores), ``image_size`` (w, h) and,
+  only where the real groups have one, ``dense_descriptors``. **Every dataset takes the dtype of the same
+  dataset in a real group of that file** (float16 / int64 for hloc's ``as_half``) and ``keypoints`` gets the
+  real group's ``uncertainty`` attribute. Group attributes (outside hloc's schema, ignored by hloc):
+  ``rendernet_mode``, ``local_teacher``, ``global_teacher``, ``checkpoint``.
+- ``global-feats.h5`` (in place): ``virtual/...`` with ``global_descriptor`` (D,) in the real groups' dtype.
+  **Global space.** The descriptor must live where the real ones live (the fitted global model's PCA-whitened,
+  L2-normalised space), so: when the checkpoint's global target is the *raw* teacher output (the aggregate
+  before whitening; ``global_target: raw`` in the checkpoint's ``conf`` or ``extra``, or inferred when
+  RenderNet_G's dimension is the raw one), RenderNet_G's output goes through the real database's fitted
+  :class:`GlobalModel` (``transform``: the same mean, projection and L2); when it is the whitened output
+  (``global_target: whitened``, or inferred from the dimension: the default, since the global teacher's output
+  is whitened) it is written as it is, after checking that the checkpoint was trained against the same
+  fitted model (its teachers' ``global_fitted_on`` tag against the model's ``fitted_on``; a GeM-shaped FC is
+  swapped for the database's whitening, anything else raises, see :func:`match_global_space`). The fitted model is the ``<global-feats stem>-model.npz`` that
+  ``extract_global`` saves beside the file (``global_model`` to override).
+- ``OUT/virtual-geometry.h5``: per virtual name, ``points3d`` (N, 3) float32 world point of each keypoint,
+  ``camera`` (params, float64; attrs ``model``, ``width``, ``height``), ``cam_from_world`` (4, 4) float64,
+  ``sources`` (names of the source views, utf-8 strings), ``source_index`` (N,) int32 index into
+  ``sources`` of each keypoint's source view, ``source_keypoint`` (N,) int32 index of it in that view's
+  group of features.h5; attrs ``mode``, ``floor``, ``scan``.
+- ``OUT/virtual-db-report.json``: views sampled / valid / written / skipped, seconds per view.
+
+Modes (the ablations)
+    ``rendernet`` (default): local descriptors from RenderNet_L, global from RenderNet_G.
+    ``projected``: the local descriptors are those projected from the sources without revision (the paper's
+        "w/o local": ``render()['descriptors']``, exactly); the global descriptor is still RenderNet_G's (the
+        paper removes only the local revision), or with ``projected_global: teacher`` the fitted global model
+        applied to the projected features (VLAD of the projected descriptors, GeM of the valid cells of F_p),
+        which needs no checkpoint.
+    ``render_image`` (RenderImageNet): a network with RenderNet's input (I_p, F_p and their masks) synthesises
+        the image (:class:`RenderImageNet`; the checkpoint given is one of it, saved with
+        :func:`rendernet.save_checkpoint` and ``model_conf['architecture'] == 'render_image'``), then the local
+        teacher runs on the synthesised image: descriptors are its dense map sampled at the projected keypoints
+        (the 3D of the keypoints must stay known), the global descriptor is the fitted global model on the
+        teacher's output (sparse descriptors for VLAD, the dense map for GeM). No trained RenderImageNet
+        exists yet: the training script must still learn one; a missing checkpoint raises a clear error.
+
+Sources
+    A source view is a database view of the virtual view's floor: image, world XYZ (the dataset's), the
+    keypoints, scores and descriptors of its group in features.h5 (so the projected descriptors are the real
+    database's own) and the teacher's dense map: the group's ``dense_descriptors`` when it has one (the
+    ``xfeat-dense`` conf), else XFeat run on the image (resized to ``source_resize_max`` as extract_features
+    does). SourceViews are kept in a small LRU cache (``source_cache``), views being ordered by scan.
+
+Teacher check
+    The local teacher of features.h5 is the root attribute ``local_teacher`` when a writer set one, else the
+    one implied by the real groups' descriptor dimension (64: xfeat, 256: superpoint); the global teacher is
+    the fitted global model's kind. A checkpoint whose ``teachers`` (``{"local": ..., "global": ...}``) or whose
+    descriptor / global dimensions disagree raises ValueError naming the checkpoint and the file. Existing
+    virtual groups written with another mode or teacher are an error too (use another file or ``overwrite``).
+
+Streaming and resuming
+    One view at a time (select, render, describe, write, release); only the SourceView cache is kept. A view
+    counts as done only when features.h5, global-feats.h5 and virtual-geometry.h5 all have its group (each
+    written atomically with :func:`io.write_group`); done views are skipped unless ``overwrite``.
+
+:func:`network_inputs` builds RenderNet's input from a render (the image resized to the teacher's network
+size): training should use the same function so that train and build see the same inputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import time
+from pathlib import Path
+from typing import Optional
+
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from . import logger
+from . import virtual_views as vv
+from .extract_features import load_image, read_image
+from .io import FormatError, clean_partial, list_h5_names, open_h5, write_group
+from .render import SourceView, render, select_sources
+from .rendernet import load_checkpoint, load_model
+from .teachers.base_model import BaseModel
+from .teachers.global_descriptors import GlobalModel
+from .teachers.xfeat import XFeat, sample_dense_descriptors
+
+MODES = ("rendernet", "projected", "render_image")
+GEOMETRY_FILE = "virtual-geometry.h5"
+REPORT_FILE = "virtual-db-report.json"
+LOCAL_TEACHER_DIMS = {"xfeat": 64, "superpoint": 256, "superpoint_inloc": 256, "superpoint_aachen": 256,
+                      "superpoint_max": 256}
+DIM_TO_LOCAL_TEACHER = {64: "xfeat", 256: "superpoint"}
+
+default_conf = {
+    "mode": "rendernet",
+    "num_sources": 4,           # k nearby real views per virtual view
+    "max_distance": 10.0,       # m: sources farther from the virtual centre do not qualify
+    "min_cos": 0.5,             # cosine between optical axes a source needs
+    "angle_weight": 2.0,        # ranking of the qualifying sources: distance + angle_weight * (1 - cos)
+    "min_keypoints": 1,         # views with fewer projected keypoints are skipped (logged)
+    "source_cache": 16,         # SourceViews kept in memory
+    "source_resize_max": 1024,  # XFeat's input size for a source's dense map when features.h5 has none
+    "projected_global": "rendernet",  # projected mode: 'rendernet' (RenderNet_G) or 'teacher' (see above)
+    "global_target": None,      # None: from the checkpoint, else by dimension; 'raw' or 'whitened' to force
+    "validate": True,           # virtual_views.filter_valid on the views (sampled or from a file)
+    "render": {},               # render conf, over the checkpoint's conf['render'] (if any)
+    "teacher": {"name": "xfeat", "max_keypoints": 4096, "detection_threshold": 0.05},  # render_image mode
+    "device": None,             # None: cuda where available
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# RenderImageNet (the render_image ablation)
+
+
+class RenderImageNet(BaseModel):
+    """A small image-synthesis network with RenderNet's input: I_p, F_p and masks -> an image.
+
+    Inputs as :class:`RenderNet`: ``image`` (B, 3, H, W), ``image_mask`` (B, 1, H, W), ``features``
+    (B, n, H/8, W/8), ``feature_mask`` (B, 1, H/8, W/8). Output: ``image`` (B, 3, H, W) in [0, 1] =
+    clamp(I_p + residual), the residual's last layer zero-initialised (so the untrained net returns I_p).
+    """
+
+    default_conf = {"architecture": "render_image", "descriptor_dim": 64, "channels": 32,
+                    # accepted (unused) because rendernet.save_checkpoint stores them in model_conf
+                    "weights": None, "backbone_weights": None, "expected_teachers": None}
+    required_inputs = ["image", "features"]
+
+    def _init(self, conf):
+        n, c = int(conf["descriptor_dim"]), int(conf["channels"])
+        self.net = nn.Sequential(nn.Conv2d(3 + 1 + n + 1, c, 3, padding=1), nn.ReLU(inplace=True),
+                                 nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, 3, 3, padding=1))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def _forward(self, data):
+        image = data["image"].float()
+        H, W = image.shape[-2:]
+        im = data.get("image_mask")
+        im = (image.abs().sum(1, keepdim=True) > 0).float() if im is None else im.float()
+        fm = data.get("feature_mask")
+        fm = (data["features"].abs().sum(1, keepdim=True) > 0).float() if fm is None else fm.float()
+        up = lambda x: F.interpolate(x.float(), (H, W), mode="nearest")  # noqa: E731
+        x = torch.cat([image, im, up(data["features"]), up(fm)], 1)
+        return {"image": (image + self.net(x)).clamp(0, 1)}
+
+
+def load_render_image_net(path, expected_teachers=None, map_location="cpu") -> tuple[RenderImageNet, dict]:
+    """A RenderImageNet from a checkpoint of :func:`rendernet.save_checkpoint`; clear errors otherwise."""
+    path = Path(path) if path is not None else None
+    if path is None or not path.is_file():
+        raise FileNotFoundError(
+            f"render_image mode needs a RenderImageNet checkpoint (an image-synthesis network trained with "
+            f"RenderNet's input), and there is none at {path}: train one first (no trained RenderImageNet ships "
+            f"with the package), or use the 'rendernet' or 'projected' mode.")
+    ckpt = load_checkpoint(path, expected_teachers, map_location)
+    mconf = ckpt.get("model_conf") or {}
+    if mconf.get("architecture") != "render_image":
+        raise ValueError(f"{path} is a RenderNet checkpoint, not a RenderImageNet one (model_conf['architecture'] "
+                         f"= {mconf.get('architecture')!r}); render_image mode needs a RenderImageNet checkpoint")
+    net = RenderImageNet({k: v for k, v in mconf.items() if k in RenderImageNet.default_conf})
+    net.load_state_dict(ckpt["model"])
+    return net.eval(), ckpt
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs, checks
+
+
+def network_inputs(rendered: dict, camera: dict) -> dict:
+    """RenderNet's batched input from one :func:`render` output.
+
+    The feature grid (h, w) fixes the network size (8h, 8w) (the teacher's: sides rounded down to multiples
+    of 32); I_p is resized to it bilinearly (as XFeat resizes a real image), its mask by nearest neighbour, and
+    I_p is zeroed outside the mask (what ``train.make_batch`` does). Returns ``image`` (1, 3, 8h, 8w), ``image_mask`` (1, 1, 8h, 8w), ``features`` (1, n, h, w),
+    ``feature_mask`` (1, 1, h, w) and ``size`` (W, H) of the virtual image.
+    """
+    W, H = int(camera["width"]), int(camera["height"])
+    feats = rendered["features"][None].float()
+    h, w = feats.shape[-2:]
+    image = rendered["image"][None].float()
+    mask = rendered["image_mask"][None, None].float()
+    if (8 * h, 8 * w) != (H, W):
+        image = F.interpolate(image, (8 * h, 8 * w), mode="bilinear", align_corners=False)
+        mask = F.interpolate(mask, (8 * h, 8 * w), mode="nearest")
+        image = image * mask
+    return {"image": image, "image_mask": mask, "features": feats,
+            "feature_mask": rendered["feature_mask"][None, None].float(), "size": (W, H)}
+
+
+def _ensure_file(path: Path, what: str) -> Path:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    return path
+
+
+def _reference(path: Path, what: str, keys) -> dict:
+    """Dtypes, shapes and attrs of the first real (non-virtual) group of an hloc file that has ``keys``."""
+    with open_h5(path, what=what) as fd:
+        ref = None
+        for name in fd:
+            if name == "virtual" or name.startswith("__"):
+                continue
+            grp = fd[name]
+
+            def first(g, prefix):  # nested names (database/cutouts/...): descend to a group with datasets
+                if all(k in g and isinstance(g[k], h5py.Dataset) for k in keys):
+                    return prefix, g
+                for k in g:
+                    if isinstance(g[k], h5py.Group):
+                        found = first(g[k], f"{prefix}/{k}")
+                        if found:
+                            return found
+                return None
+
+            ref = first(grp, name) if isinstance(grp, h5py.Group) else None
+            if ref:
+                break
+        if not ref:
+            raise FormatError(f"{what} {path} has no real (non-virtual) group with {list(keys)}: build the real "
+                              "database's file first")
+        name, grp = ref
+        info = {"name": name, "dtypes": {k: grp[k].dtype for k in grp if isinstance(grp[k], h5py.Dataset)},
+                "shapes": {k: grp[k].shape for k in grp if isinstance(grp[k], h5py.Dataset)},
+                "uncertainty": grp["keypoints"].attrs.get("uncertainty") if "keypoints" in grp else None,
+                "root_attrs": dict(fd.attrs)}
+    return info
+
+
+def local_teacher_of(features_ref: dict) -> tuple[Optional[str], int]:
+    """(the local teacher name of features.h5 or None when unknown, its descriptor dimension)."""
+    dim = int(features_ref["shapes"]["descriptors"][0])
+    name = features_ref["root_attrs"].get("local_teacher")
+    name = name.decode() if isinstance(name, bytes) else name
+    return (str(name) if name is not None else DIM_TO_LOCAL_TEACHER.get(dim)), dim
+
+
+def check_teachers(ckpt: dict, ckpt_path: Path, features: Path, features_ref: dict, global_model: GlobalModel,
+                   global_model_path: Path, model_conf: Optional[dict]):
+    """Raise ValueError where the checkpoint's teachers or dimensions disagree with the database's files."""
+    teachers = ckpt.get("teachers") or {}
+    teachers = teachers if isinstance(teachers, dict) else {"local": teachers}
+    file_teacher, dim = local_teacher_of(features_ref)
+    ck_local = teachers.get("local")
+    if ck_local is not None:
+        ck_dim = LOCAL_TEACHER_DIMS.get(str(ck_local))
+        stamped = features_ref["root_attrs"].get("local_teacher")
+        if (stamped is not None and str(ck_local) != file_teacher) or (ck_dim is not None and ck_dim != dim):
+            raise ValueError(
+                f"Teacher mismatch: checkpoint {ckpt_path} was trained with local teacher {ck_local!r}"
+                f"{f' ({ck_dim}-d)' if ck_dim else ''}, but features file {features} holds "
+                f"{file_teacher or 'unknown'} descriptors ({dim}-d, group {features_ref['name']!r}): "
+                "its virtual descriptors would not match the real ones")
+    if model_conf is not None and int(model_conf.get("descriptor_dim", dim)) != dim:
+        raise ValueError(f"Teacher mismatch: checkpoint {ckpt_path} outputs {model_conf['descriptor_dim']}-d local "
+                         f"descriptors, features file {features} holds {dim}-d ones (group {features_ref['name']!r})")
+    ck_global = teachers.get("global")
+    if ck_global is not None and str(ck_global) != global_model.kind:
+        raise ValueError(f"Teacher mismatch: checkpoint {ckpt_path} was trained with global teacher {ck_global!r}, "
+                         f"but the global features were made by a {global_model.kind!r} model ({global_model_path})")
+
+
+def match_global_space(net, ckpt: dict, global_model: GlobalModel, global_model_path: Path, path):
+    """Make RenderNet_G's whitened output live in the database's space, or raise.
+
+    A checkpoint whose teachers say ``global_fitted_on`` (the tag of the global model it was trained against)
+    other than the database model's ``fitted_on`` was trained in another PCA space. With a GeM-shaped head (FC
+    k -> m fed by the pooled k-d feature, k = the whitening's input) the FC is swapped for the database's
+    whitening (as fine-tuning does); otherwise ValueError (fine-tune against the database's global model).
+    """
+    teachers = ckpt.get("teachers") if isinstance(ckpt.get("teachers"), dict) else {}
+    trained_on, db_on = teachers.get("global_fitted_on"), global_model.fitted_on
+    if not trained_on or not db_on or str(trained_on) == str(db_on):
+        return
+    conf = net.conf
+    if conf.get("global_head_dim") == global_model.projection.shape[1] and not conf.get("residual_global"):
+        from .rendernet import whitening_head
+        w, b = whitening_head(global_model)
+        with torch.no_grad():
+            net.fc.weight.copy_(w.to(net.fc.weight))
+            net.fc.bias.copy_(b.to(net.fc.bias))
+        logger.info("RenderNet_G of %s was trained against the global model %r; its FC is replaced by the "
+                    "whitening of the database's model %s (%r).", path, trained_on, global_model_path, db_on)
+        return
+    raise ValueError(f"Global space mismatch: checkpoint {path} was trained against a global model fitted on "
+                     f"{trained_on!r}, the database's global model {global_model_path} was fitted on {db_on!r}: its "
+                     "global descriptors would not be comparable; fine-tune it with the database's global model "
+                     "(train's finetune.global_model_path)")
+
+
+def global_target(ckpt: dict, model_conf: dict, global_model: GlobalModel, forced: Optional[str], path) -> str:
+    """'raw' or 'whitened': what RenderNet_G was trained to output (see the module docstring)."""
+    m = int(model_conf["global_dim"])
+    raw_dim = int(np.asarray(global_model.mean).shape[-1])
+    stated = forced or (ckpt.get("conf") or {}).get("global_target") or (ckpt.get("extra") or {}).get("global_target")
+    if stated is not None:
+        if stated not in ("raw", "whitened"):
+            raise ValueError(f"{path}: global_target must be 'raw' or 'whitened', got {stated!r}")
+        need = raw_dim if stated == "raw" else global_model.dim
+        if m != need:
+            raise ValueError(f"Teacher mismatch: checkpoint {path} outputs {m}-d global descriptors as its {stated} "
+                             f"target, the fitted global model's {stated} descriptors are {need}-d")
+        return stated
+    if m == global_model.dim:
+        return "whitened"
+    if m == raw_dim:
+        return "raw"
+    raise ValueError(f"Teacher mismatch: checkpoint {path} outputs {m}-d global descriptors; the fitted global "
+                     f"model gives {global_model.dim}-d (whitened) or {raw_dim}-d (raw) ones")
+
+
+# ---------------------------------------------------------------------------------------------
+# Sources
+
+
+class SourceProvider:
+    """SourceViews of database names (LRU-cached) and the candidate poses of each floor."""
+
+    def __init__(self, dataset, features: Path, conf: dict, device):
+        self.dataset, self.features, self.conf, self.device = dataset, Path(features), conf, device
+        self.cache: collections.OrderedDict[str, SourceView] = collections.OrderedDict()
+        self._floors: dict = {}
+        self._xfeat = None
+
+    def candidates(self, floor) -> tuple[list[str], np.ndarray]:
+        """(database names, cam_from_world (M, 4, 4)) of a floor (all floors when None)."""
+        if floor not in self._floors:
+            names = self.dataset.database_names([floor] if floor is not None else None)
+            with open_h5(self.features, what="features file") as fd:
+                names = [n for n in names if n in fd]
+            poses = np.stack([np.asarray(self.dataset.cutout_pose(n)[1], np.float64) for n in names]) \
+                if names else np.zeros((0, 4, 4))
+            self._floors[floor] = (names, poses)
+        return self._floors[floor]
+
+    def choose(self, view: dict) -> list[str]:
+        """Names of the sources of a view: those qualifying for select_sources, best by distance + angle."""
+        names, poses = self.candidates(view.get("floor"))
+        T = np.asarray(view["cam_from_world"], np.float64)
+        c = self.conf
+        idx = select_sources(T, poses, k=len(poses), max_distance=c["max_distance"], min_cos=c["min_cos"],
+                             target_name=f"virtual view {view['name']}")
+        R, t = poses[idx, :3, :3], poses[idx, :3, 3]
+        centers = -np.einsum("nji,nj->ni", R, t)
+        c_t = -T[:3, :3].T @ T[:3, 3]
+        score = np.linalg.norm(centers - c_t, axis=1) + c["angle_weight"] * (1 - R[:, 2, :] @ T[2, :3])
+        return [names[i] for i in idx[np.argsort(score, kind="stable")][: int(c["num_sources"])]]
+
+    def teacher(self):
+        if self._xfeat is None:
+            self._xfeat = XFeat({"dense": True, "max_keypoints": 1}).eval().to(self.device)
+        return self._xfeat
+
+    def get(self, name: str) -> SourceView:
+        if name in self.cache:
+            self.cache.move_to_end(name)
+            return self.cache[name]
+        with open_h5(self.features, what="features file") as fd:
+            grp = fd[name]
+            feats = {k: grp[k][()] for k in ("keypoints", "scores", "descriptors", "dense_descriptors") if k in grp}
+            size = tuple(int(s) for s in grp["image_size"][()]) if "image_size" in grp else None
+        view = self.dataset.database_view(name)
+        image = read_image(view.image_path)
+        feats = {k: v.astype(np.float32) for k, v in feats.items()}
+        # from_arrays drops score-0 keypoints (batch padding): keep them, so that indices stay the group's
+        feats["scores"] = np.maximum(feats["scores"], np.float32(1e-12))
+        if "dense_descriptors" not in feats:
+            data = load_image(view.image_path, {"resize_max": self.conf["source_resize_max"]})
+            with torch.no_grad():
+                feats["dense_descriptors"] = self.teacher().dense_forward(
+                    torch.from_numpy(data["image"])[None].to(self.device))[0][0]
+        src = SourceView.from_arrays(image, view.world_xyz(), view.camera, view.cam_from_world, feats,
+                                     features_image_size=size, name=name, device=self.device)
+        self.cache[name] = src
+        while len(self.cache) > int(self.conf["source_cache"]):
+            self.cache.popitem(last=False)
+        return src
+
+
+# ---------------------------------------------------------------------------------------------
+# Describing one view
+
+
+def _cast(x: np.ndarray, ref_dtypes: dict, key: str) -> np.ndarray:
+    dtype = ref_dtypes.get(key)
+    return np.ascontiguousarray(x.astype(dtype) if dtype is not None else x)
+
+
+class Describer:
+    """The per-mode descriptor computation of one rendered view."""
+
+    def __init__(self, mode: str, net, global_model: GlobalModel, target: Optional[str], conf: dict, device):
+        self.mode, self.net, self.global_model, self.target, self.conf = mode, net, global_model, target, conf
+        self.device = device
+        self.teacher = None
+        if mode == "render_image":
+            tconf = dict(conf["teacher"])
+            tconf.pop("name", None)
+            self.teacher = XFeat({**tconf, "dense": True}).eval().to(device)
+
+    def _global_from_net(self, g: torch.Tensor) -> np.ndarray:
+        g = g.detach().double().cpu().numpy()
+        if self.target == "raw":
+            return self.global_model.transform(g)[0]
+        return (g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12))[0].astype(np.float32)
+
+    @torch.no_grad()
+    def __call__(self, rendered: dict, camera: dict) -> tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
+        """(local descriptors (n, M) float32, global descriptor (D,) float32, dense map (n, h, w) or None)."""
+        inp = network_inputs(rendered, camera)
+        size = inp.pop("size")
+        kp = rendered["keypoints"][None].float()
+        gm = self.global_model
+        if self.mode == "rendernet":
+            pred = self.net(inp)
+            dense = pred["dense_descriptors"]
+            desc = self.net.sampler(dense, kp, size)[0]
+            return desc.cpu().numpy(), self._global_from_net(pred["global_descriptor"]), dense[0].cpu().numpy()
+        if self.mode == "projected":
+            desc = rendered["descriptors"].float()
+            if self.conf["projected_global"] == "teacher":
+                if gm.kind == "vlad":
+                    raw = gm.aggregate(desc.cpu().numpy())
+                else:
+                    f = rendered["features"][:, rendered["feature_mask"]].float()
+                    raw = gm.aggregate(f[:, None].cpu().numpy())
+                glob = gm.transform(raw[None])[0]
+            else:
+                glob = self._global_from_net(self.net(inp)["global_descriptor"])
+            return desc.cpu().numpy(), glob, rendered["features"].cpu().numpy()
+        # render_image: the teacher on the synthesised image
+        image = self.net(inp)["image"]
+        W, H = size
+        if tuple(image.shape[-2:]) != (H, W):
+            image = F.interpolate(image, (H, W), mode="bilinear", align_corners=False)
+        pred = self.teacher({"image": image})
+        dense = pred["dense_descriptors"]
+        desc = sample_dense_descriptors(dense, kp, size)[0]
+        if gm.kind == "vlad":
+            raw = gm.aggregate(pred["descriptors"][0][:, pred["scores"][0] > 0].cpu().numpy())
+        else:
+            raw = gm.aggregate(dense[0].cpu().numpy())
+        return desc.cpu().numpy(), gm.transform(raw[None])[0], dense[0].cpu().numpy()
+
+
+# ---------------------------------------------------------------------------------------------
+# Main
+
+
+def _done_names(paths: list[Path]) -> set[str]:
+    done = None
+    for p in paths:
+        names = {n for n in list_h5_names(p) if n.startswith(vv.VIRTUAL_PREFIX)} if p.exists() else set()
+        done = names if done is None else done & names
+    return done or set()
+
+
+def _check_existing(features: Path, done: set[str], mode: str, teacher: Optional[str]):
+    """Existing virtual groups must come from the same mode and local teacher."""
+    if not done:
+        return
+    with open_h5(features, what="features file") as fd:
+        name = sorted(done)[0]
+        attrs = fd[name].attrs
+        m, t = attrs.get("rendernet_mode"), attrs.get("local_teacher")
+    if m is not None and str(m) != mode:
+        raise ValueError(f"features file {features} already holds virtual views built in mode {m!r} (e.g. {name!r}); "
+                         f"this run is in mode {mode!r}: write the ablation into a copy of the file, or overwrite")
+    if t is not None and teacher is not None and str(t) != str(teacher):
+        raise ValueError(f"features file {features} already holds virtual views of local teacher {t!r} (e.g. "
+                         f"{name!r}), this checkpoint's teacher is {teacher!r}")
+
+
+def main(dataset_dir: Optional[Path], features: Path, global_features: Path, checkpoint: Optional[Path],
+         outputs: Path, mode: str = "rendernet", poses: Optional[Path] = None, overwrite: bool = False,
+         conf: Optional[dict] = None, views: Optional[list[dict]] = None, dataset=None, floors=None,
+         virtual_conf: Optional[dict] = None, global_model: Optional[Path] = None,
+         max_views: Optional[int] = None) -> Path:
+    """Build the virtual database; returns the path of ``outputs / virtual-geometry.h5``.
+
+    dataset: an InLocDataset-like object (default ``InLocDataset(dataset_dir, cache_dir=outputs)``);
+    views: the virtual views to build (dicts as :func:`virtual_views.sample_poses` returns), else those of
+        ``poses`` (a :func:`virtual_views.poses_from_file` file), else sampled on ``floors`` with
+        ``virtual_conf``; validated with filter_valid unless ``conf['validate']`` is False;
+    max_views: build at most this many (after skipping the done ones), e.g. for a smoke test.
+    """
+    conf = {**default_conf, **(conf or {}), "mode": mode}
+    unknown = set(conf) - set(default_conf)
+    if unknown:
+        raise ValueError(f"build_virtual_db: unknown conf keys {sorted(unknown)} (known: {sorted(default_conf)})")
+    if mode not in MODES:
+        raise ValueError(f"Unknown mode {mode!r} (expected one of {MODES})")
+    features, global_features, outputs = Path(features), Path(global_features), Path(outputs)
+    _ensure_file(features, "features file")
+    _ensure_file(global_features, "global features file")
+    global_model_path = Path(global_model) if global_model is not None else \
+        global_features.with_name(global_features.stem + "-model.npz")
+    if not global_model_path.is_file():
+        raise FileNotFoundError(f"fitted global model not found: {global_model_path} (extract_global saves it beside "
+                                f"{global_features}; pass global_model otherwise)")
+    gmodel = GlobalModel.load(global_model_path)
+    outputs.mkdir(parents=True, exist_ok=True)
+    geometry = outputs / GEOMETRY_FILE
+    for path, what in ((features, "features file"), (global_features, "global features file"),
+                       (geometry, "virtual geometry file")):
+        if path.exists():
+            with open_h5(path, "a", what=what) as fd:
+                clean_partial(fd)
+    fref = _reference(features, "features file", ("keypoints", "descriptors"))
+    gref = _reference(global_features, "global features file", ("global_descriptor",))
+    if gref["shapes"]["global_descriptor"] != (gmodel.dim,):
+        raise FormatError(f"global features file {global_features}: real descriptors are "
+                          f"{gref['shapes']['global_descriptor']}, the fitted model {global_model_path} gives "
+                          f"({gmodel.dim},): they do not belong together")
+
+    device = torch.device(conf["device"] or ("cuda" if torch.cuda.is_available() else "cpu"))
+    needs_net = mode == "rendernet" or mode == "render_image" or conf["projected_global"] == "rendernet"
+    net, ckpt, target, teacher_names = None, {}, None, {}
+    if mode == "render_image":
+        net, ckpt = load_render_image_net(checkpoint)
+        check_teachers(ckpt, Path(checkpoint), features, fref, gmodel, global_model_path, net.conf)
+    elif needs_net:
+        if checkpoint is None:
+            raise ValueError(f"mode {mode!r} needs a RenderNet checkpoint (projected mode without one: "
+                             "conf projected_global='teacher')")
+        _ensure_file(Path(checkpoint), "RenderNet checkpoint")
+        if (load_checkpoint(checkpoint).get("model_conf") or {}).get("architecture") == "render_image":
+            raise ValueError(f"{checkpoint} is a RenderImageNet checkpoint: use it with mode 'render_image'")
+        net, ckpt = load_model(checkpoint)
+        check_teachers(ckpt, Path(checkpoint), features, fref, gmodel, global_model_path, net.conf)
+        target = global_target(ckpt, net.conf, gmodel, conf["global_target"], checkpoint)
+        if target == "whitened":
+            match_global_space(net, ckpt, gmodel, global_model_path, checkpoint)
+        logger.info("RenderNet_G's target is the %s global descriptor%s.", target,
+                    ": whitened with the database's global model" if target == "raw" else "")
+    if net is not None:
+        net = net.to(device).eval()
+    teacher_names = ckpt.get("teachers") if isinstance(ckpt.get("teachers"), dict) else {}
+    local_teacher = teacher_names.get("local") or local_teacher_of(fref)[0]
+    render_conf = {**((ckpt.get("conf") or {}).get("render") or {}), **conf["render"]}
+
+    if dataset is None:
+        if dataset_dir is None:
+            raise ValueError("Give dataset_dir or dataset")
+        from .datasets.inloc import InLocDataset
+        dataset = InLocDataset(dataset_dir, cache_dir=outputs)
+
+    # The views, done ones first skipped (cheap), then validated.
+    if views is None:
+        views = vv.poses_from_file(poses) if poses is not None else \
+            vv.sample_poses(dataset, floors, vv.resolve_conf(virtual_conf))
+    views = list(views)
+    total = len(views)
+    done = set() if overwrite else _done_names([features, global_features, geometry])
+    if not overwrite:
+        _check_existing(features, done & {v["name"] for v in views}, mode, local_teacher)
+    todo = [v for v in views if v["name"] not in done]
+    skipped_done = total - len(todo)
+    report = {"mode": mode, "total": total, "skipped_done": skipped_done}
+    if conf["validate"] and todo:
+        todo, vreport = vv.filter_valid(todo, dataset, vv.resolve_conf(virtual_conf))
+        report["validity"] = {k: v for k, v in vreport.items() if k != "views"}
+    report["valid"] = len(todo)
+    if max_views is not None:
+        todo = todo[:max_views]
+    logger.info("Virtual views: %d in all, %d already built (skipped), %d to build in mode %r.",
+                total, skipped_done, len(todo), mode)
+
+    provider = SourceProvider(dataset, features, conf, device)
+    describer = Describer(mode, net, gmodel, target, conf, device)
+    ck_name = str(checkpoint) if checkpoint is not None else ""
+    written, few, t0 = 0, [], time.perf_counter()
+    for view in tqdm(todo, desc=f"virtual views ({mode})", smoothing=0.1):
+        name, camera, T = view["name"], view["camera"], np.asarray(view["cam_from_world"], np.float64)
+        src_names = provider.choose(view)
+        sources = [provider.get(n) for n in src_names]
+        out = render(camera, T, sources, render_conf)
+        M = len(out["keypoints"])
+        if M < conf["min_keypoints"]:
+            few.append(name)
+            logger.warning("Virtual view %s: %d projected keypoints (< %d): skipped.", name, M, conf["min_keypoints"])
+            continue
+        desc, glob, dense = describer(out, camera)
+        kp = out["keypoints"].cpu().numpy().astype(np.float32)
+        feats = {"keypoints": _cast(kp, fref["dtypes"], "keypoints"),
+                 "descriptors": _cast(desc.astype(np.float32), fref["dtypes"], "descriptors"),
+                 "scores": _cast(out["scores"].cpu().numpy().astype(np.float32), fref["dtypes"], "scores"),
+                 "image_size": _cast(np.array([camera["width"], camera["height"]], np.int64), fref["dtypes"],
+                                     "image_size")}
+        if "dense_descriptors" in fref["dtypes"] and dense is not None:
+            feats["dense_descriptors"] = _cast(dense.astype(np.float32), fref["dtypes"], "dense_descriptors")
+        unc = fref["uncertainty"]
+        attrs = {"rendernet_mode": mode, "checkpoint": ck_name, "local_teacher": str(local_teacher or ""),
+                 "global_teacher": gmodel.kind}
+        geo = {"points3d": out["points3d"].cpu().numpy().astype(np.float32),
+               "camera": np.asarray(camera["params"], np.float64),
+               "cam_from_world": T,
+               "sources": np.array(src_names, dtype=h5py.string_dtype()),
+               "source_index": out["source"].cpu().numpy().astype(np.int32),
+               "source_keypoint": out["source_keypoint"].cpu().numpy().astype(np.int32)}
+        cam_attrs = {"model": camera["model"], "width": int(camera["width"]), "height": int(camera["height"])}
+        with open_h5(geometry, "a", what="virtual geometry file") as fd:
+            write_group(fd, name, geo, attrs={"mode": mode, "floor": str(view.get("floor") or ""),
+                                              "scan": str(view.get("scan") or "")},
+                        dataset_attrs={"camera": cam_attrs})
+        with open_h5(global_features, "a", what="global features file") as fd:
+            write_group(fd, name, {"global_descriptor": _cast(glob.astype(np.float32), gref["dtypes"],
+                                                              "global_descriptor")}, attrs=attrs)
+        with open_h5(features, "a", what="features file") as fd:
+            write_group(fd, name, feats, attrs=attrs,
+                        dataset_attrs={"keypoints": {"uncertainty": unc}} if unc is not None else None)
+        written += 1
+        del out, sources, desc, glob, dense, feats, geo
+    dt = time.perf_counter() - t0
+    report.update({"written": written, "skipped_few_keypoints": few,
+                   "seconds_per_view": dt / written if written else None})
+    logger.info("Virtual database (%s): wrote %d views (%.2f s each), skipped %d already built and %d with too few "
+                "keypoints; %d of %d views were valid. Geometry in %s.", mode, written,
+                dt / max(written, 1), skipped_done, len(few), report["valid"], total, geometry)
+    (outputs / REPORT_FILE).write_text(json.dumps(report, indent=1, default=float))
+    return geometry
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", type=Path, required=True, help="InLoc-layout dataset root")
+    parser.add_argument("--features", type=Path, required=True, help="the real database's features.h5")
+    parser.add_argument("--global_features", type=Path, required=True, help="the real database's global-feats.h5")
+    parser.add_argument("--global_model", type=Path, help="fitted global model (default: beside global_features)")
+    parser.add_argument("--checkpoint", type=Path, help="RenderNet (or RenderImageNet for render_image) checkpoint")
+    parser.add_argument("--outputs", type=Path, required=True)
+    parser.add_argument("--mode", default="rendernet", choices=MODES)
+    parser.add_argument("--projected_global", default="rendernet", choices=["rendernet", "teacher"])
+    parser.add_argument("--poses", type=Path, help="virtual views from this file instead of sampling")
+    parser.add_argument("--virtual_conf", type=Path, help="virtual views YAML (default: confs/virtual_views.yaml)")
+    parser.add_argument("--floors", nargs="*")
+    parser.add_argument("--num_sources", type=int, default=default_conf["num_sources"])
+    parser.add_argument("--no_validate", action="store_true")
+    parser.add_argument("--max_views", type=int)
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args()
+    main(args.dataset, args.features, args.global_features, args.checkpoint, args.outputs, args.mode, args.poses,
+         args.overwrite, {"projected_global": args.projected_global, "num_sources": args.num_sources,
+                          "validate": not args.no_validate},
+         floors=args.floors, virtual_conf=vv.load_conf(args.virtual_conf), global_model=args.global_model,
+         max_views=args.max_views)

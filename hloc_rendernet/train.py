@@ -1,0 +1,755 @@
+"""Distillation training of RenderNet (section III.B of the RenderNet paper), and fine-tuning on a database.
+
+    python -m hloc_rendernet.train --conf confs/train_cpu.yaml --output outputs/train [--resume]
+    python -m hloc_rendernet.train --conf confs/train_cpu.yaml --finetune datasets/demo   # + fine-tuning
+
+A training pair is a *target* posed frame and ``num_sources`` nearby *source* frames. The sources' colours,
+world XYZ and teacher outputs (XFeat dense map and keypoints) are projected into the target view with
+:func:`hloc_rendernet.render.render_batch`, giving I_p and F_p; the teachers run on the real target image.
+RenderNet is trained so that
+
+    loss = global_weight * mean_b || G(I_p, F_p)_b - g_b ||^2
+         + local_weight  * sum_{b,cells} M * || L(I_p, F_p) - D ||^2 / sum M
+
+with ``g`` the global teacher's descriptor of the target image (L2-normalised, as is G), ``D`` XFeat's dense
+map of the target image (both dense maps L2-normalised per cell first with ``loss.normalize_local``, the space
+descriptors are compared in: sparse descriptors are the normalised map sampled at keypoints), and ``M`` the
+render's ``feature_mask`` (cells that received projected features) dilated by ``loss.mask_dilation`` cells
+(1 by default: a one-cell ring around the projected region, where RenderNet_L has to synthesise what the
+sources do not cover, so keypoints at its border still get a learned descriptor).
+
+Stages. ``pretrain`` (when ``data.scannet_dir`` is set): targets are the frames of ScanNet-layout sequences, the
+sources are drawn *uniformly* among the target's neighbours (the paper's sampling): frames of the same scene
+within ``frame_window`` frame indices that :func:`~hloc_rendernet.render.select_sources` accepts (camera centre
+within ``max_distance``, optical axes with cosine >= ``min_cos``, the ``neighbour_pool`` nearest), never the
+target itself. ``finetune`` (when ``finetune.dataset_dir`` is set, or ``--finetune DIR``): targets are the
+InLoc-layout database cutouts, sources are other cutouts near them (select_sources with ``exclude`` = the
+target: a target is never its own source), as the paper fine-tunes on the test database. Fine-tuning starts
+from ``finetune.init`` (a checkpoint) or from the pretraining of the same run; each stage writes into its own
+folder ``OUTPUT/{pretrain,finetune}/``: ``checkpoint_last.pt``, ``checkpoint_best.pt`` (lowest validation
+loss), ``train_log.json`` (per-epoch train / validation losses) and ``global-teacher.npz``.
+
+Global teacher. ``teachers.global`` names a :class:`~hloc_rendernet.teachers.global_descriptors.GlobalModel`
+(``gem`` by default: GeM over XFeat's dense map + PCA whitening; ``vlad`` also works). It is loaded from
+``teachers.global.model_path`` when given, else fitted on (at most ``fit_max_frames`` of) the stage's training
+targets and saved to the stage folder; resuming reloads that file, so the targets do not change. For
+fine-tuning, ``finetune.global_model_path`` should be the database's own model (what ``extract_global`` wrote):
+RenderNet_G must produce descriptors in the space the real database descriptors live in; without it one is
+fitted on the fine-tuning cutouts. With ``gem``, RenderNet_G's head is the teacher's shape (``global_head_dim``
+= 64): its FC is initialised with the teacher's whitening and frozen (``init_heads``), so the network learns the
+whitening-independent pooled feature, and the FC is simply swapped for the database's whitening when
+fine-tuning. RenderNet_L's last 1 x 1 conv is XFeat's (``block_fusion[2]``), frozen too. The teacher names in
+the checkpoints are ``{"local": "xfeat", "global": "gem", "global_fitted_on": tag}``; a checkpoint whose
+``local`` / ``global`` teacher differs from the conf's raises a ValueError when resumed or fine-tuned from.
+
+Image sizes. Frames are resized to ``data.image_size`` (W, H) (cameras scaled, XYZ nearest). XFeat runs on
+that image resized to sides that are multiples of 32 (``network_size``), and the render's feature grid
+follows it, so I_p and its mask are resized to that size (8h x 8w) before RenderNet (e.g. 320 x 240 -> 320 x
+224): the dense maps of RenderNet, F_p and the teacher then share one grid.
+
+Caching. Each frame's resized image, XYZ, XFeat outputs and global teacher descriptor live in an LRU of
+``cache.max_frames`` frames (about 1.5 MB a frame at 320 x 240 plus the renderer's per-view cache), so memory
+stays bounded whatever the dataset size; evicted frames are recomputed.
+
+Determinism and resume. Everything is seeded from ``seed``: the model's initialisation (torch), the epoch's
+target order and each batch's sources (numpy generators derived from (seed, stage, epoch, batch), so a batch
+does not depend on what ran before it), python's ``random``. Checkpoints hold the model, the optimizer, the
+GradScaler, the step, the torch / numpy / python RNG states (as tensors), the epoch's partial loss sums and the
+log, all readable with ``torch.load(weights_only=True)``; ``--resume`` continues from ``checkpoint_last.pt`` and
+gives, on CPU, the same parameters as an uninterrupted run. ``train.max_steps`` stops a stage early (after that
+many steps in total) without changing what the steps are, which is what interrupting a run means.
+
+Devices. CUDA when available (``train.device: auto``), with mixed precision (``torch.autocast`` float16 +
+``GradScaler``) when ``train.amp``; CPU otherwise (float32). Rendering runs on the same device.
+
+Python API: ``main(conf, output_dir, resume=False, finetune_dir=None) -> Path`` (the last stage's
+``checkpoint_last.pt``), :func:`distillation_loss`, :func:`load_conf`, :class:`FrameSet`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import random
+import time
+from collections import OrderedDict
+from pathlib import Path
+from typing import Optional, Sequence
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+import yaml
+from tqdm import tqdm
+
+from . import logger
+from .datasets.scannet import list_scenes, resize_nearest
+from .extract_features import read_image
+from .extract_global import names_tag
+from .geometry import scale_camera
+from .render import SourceView, render_batch, select_sources
+from .rendernet import (RenderNet, load_checkpoint, save_checkpoint, whitening_head,
+                        xfeat_descriptor_head)
+from .teachers import get_model
+from .teachers.global_descriptors import GlobalModel
+from .teachers.xfeat import network_size
+
+CHECKPOINT = "checkpoint_last.pt"
+BEST = "checkpoint_best.pt"
+LOG = "train_log.json"
+GLOBAL_TEACHER = "global-teacher.npz"
+STAGES = {"pretrain": 0, "finetune": 1}
+
+default_conf = {
+    "seed": 0,
+    "data": {
+        "scannet_dir": None,        # folder of ScanNet-layout scenes (sceneXXXX_YY/); None: no pretraining
+        "synthetic": None,          # {preset, seed}: generate the synthetic dataset (its scannet/ folder) if missing
+        "image_size": [320, 240],   # (W, H) frames are resized to
+        "frame_step": 1,            # every n-th frame of a scene is used (targets and sources)
+        "max_frames_per_scene": None,
+        "num_sources": 4,           # sources per target (fewer where fewer neighbours qualify)
+        "frame_window": 10,         # neighbours: within this many frame indices (after frame_step); None: any
+        "max_distance": 1.5,        # metres between camera centres
+        "min_cos": 0.5,             # cosine between optical axes
+        "neighbour_pool": 8,        # sources drawn uniformly among the nearest this many qualifying neighbours
+        "val_split": "scenes",      # "scenes": the last val_num_scenes scenes (or val_scenes); "frames": every
+        "val_scenes": None,         #   val_frame_every-th frame is a validation target (never a training one)
+        "val_num_scenes": 1,
+        "val_frame_every": 5,
+    },
+    "render": {},                   # hloc_rendernet.render conf overrides
+    "teachers": {
+        "local": {"name": "xfeat", "max_keypoints": 1024, "detection_threshold": 0.05},
+        "global": {"name": "gem", "model_path": None, "fit_max_frames": 2000},  # + GlobalModel conf keys
+    },
+    "model": {},                    # RenderNet conf overrides (descriptor_dim / global_dim are set from the teachers)
+    "init_heads": True,             # copy the teachers' last layers into the heads ...
+    "freeze_heads": True,           # ... and freeze them (the paper)
+    "loss": {"global_weight": 1.0, "local_weight": 1.0, "mask_dilation": 1, "normalize_local": True},
+    "train": {
+        "epochs": 2,
+        "pairs_per_epoch": 64,
+        "batch_size": 4,
+        "lr": 1e-4,
+        "weight_decay": 0.0,
+        "grad_clip": None,          # max gradient norm, None: no clipping
+        "val_pairs": 16,
+        "checkpoint_every": 50,     # steps (and at the end of every epoch)
+        "max_steps": None,          # stop after this many steps of the stage (an interruption; None: all)
+        "device": "auto",           # auto: cuda if available, else cpu
+        "amp": True,                # mixed precision where available (CUDA)
+        "num_threads": None,        # torch CPU threads (None: torch's default)
+        "progress": True,           # tqdm bar
+    },
+    "cache": {"max_frames": 256},
+    "finetune": {
+        "dataset_dir": None,        # InLoc-layout dataset root; None: no fine-tuning
+        "init": None,               # checkpoint to start from (None: this run's pretraining, else from scratch)
+        "global_model_path": None,  # the database's global model (.npz of extract_global); None: fit one
+        "floors": None,             # floors of the database used (None: all)
+        "names": None,              # or an explicit list of cutout names
+        "max_cutouts": None,        # first n cutouts (sorted names) only
+        "image_size": None,         # None: data.image_size
+        "num_sources": None,        # None: data.*
+        "max_distance": 3.0,
+        "min_cos": 0.5,
+        "neighbour_pool": 8,
+        "val_frame_every": 10,      # every n-th cutout is a validation target
+        "epochs": 1,
+        "pairs_per_epoch": 32,
+        "batch_size": None,         # None: train.*
+        "lr": None,
+    },
+}
+
+
+def _merge(base: dict, new: dict, where: str = "conf", strict: bool = True) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in (new or {}).items():
+        if strict and k not in base:
+            raise ValueError(f"train: unknown key {where}.{k} (known: {sorted(base)})")
+        if isinstance(base.get(k), dict) and isinstance(v, dict) and base[k]:
+            open_ = k in ("local", "global")  # teacher confs take the models' own keys
+            out[k] = _merge(base[k], v, f"{where}.{k}", strict=strict and not open_)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def load_conf(conf=None) -> dict:
+    """The full training conf: the defaults updated with a dict or a YAML file (unknown keys raise)."""
+    if isinstance(conf, (str, Path)):
+        path = Path(conf)
+        if not path.is_file():
+            raise FileNotFoundError(f"training conf not found: {path}")
+        conf = yaml.safe_load(path.read_text()) or {}
+    return _merge(default_conf, conf or {})
+
+
+# ---------------------------------------------------------------------------------------------
+# Seeding
+
+
+def seed_everything(seed: int):
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict:
+    """torch / numpy / python RNG states as tensors (for a weights_only checkpoint)."""
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy_keys": torch.from_numpy(np_state[1].astype(np.int64)),
+        "numpy_pos": torch.tensor([np_state[2], np_state[3]], dtype=torch.int64),
+        "numpy_gauss": torch.tensor(np_state[4], dtype=torch.float64),
+        "python": torch.tensor(py_state[1], dtype=torch.int64),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict):
+    torch.set_rng_state(state["torch"])
+    pos, has_gauss = (int(x) for x in state["numpy_pos"])
+    np.random.set_state(("MT19937", state["numpy_keys"].numpy().astype(np.uint32), pos, has_gauss,
+                         float(state["numpy_gauss"])))
+    random.setstate((3, tuple(int(x) for x in state["python"]), None))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(list(state["cuda"]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Frames
+
+
+class FrameSet:
+    """Posed views (dataset :class:`~hloc_rendernet.datasets.base.View`) resized for training, with teachers.
+
+    views: the views; groups: a group id per view (a scene; neighbours come from the same group);
+    orders: the view's position in its sequence (frame_window); image_size: (W, H).
+    ``record(i)`` -> dict: ``source`` (:class:`SourceView` of the resized frame with XFeat's raw dense map and
+    keypoints, on ``device``), ``dense`` (n, h, w) the local teacher's map, ``global`` (m,) the global
+    teacher's descriptor (once :meth:`set_global_model` was called), ``camera``, ``cam_from_world``.
+    At most ``max_cached`` records are kept (least recently used evicted).
+    """
+
+    def __init__(self, views: Sequence, groups: Sequence[int], orders: Sequence[int], image_size, local_teacher,
+                 device, max_cached: int = 256):
+        self.views, self.groups, self.orders = list(views), np.asarray(groups), np.asarray(orders)
+        self.size = (int(image_size[0]), int(image_size[1]))
+        self.teacher, self.device = local_teacher, torch.device(device)
+        self.max_cached = max(int(max_cached), 1)
+        self.global_model: Optional[GlobalModel] = None
+        self._cache: OrderedDict = OrderedDict()
+        self.poses = np.stack([np.asarray(v.cam_from_world, np.float64) for v in self.views]) if self.views \
+            else np.zeros((0, 4, 4))
+
+    def __len__(self):
+        return len(self.views)
+
+    def camera(self, i: int) -> dict:
+        cam = self.views[i].camera
+        W, H = self.size
+        return scale_camera(cam, W / cam["width"], H / cam["height"])
+
+    @torch.no_grad()
+    def teacher_outputs(self, i: int):
+        """(resized image (H, W, 3) uint8, XFeat outputs on it with the dense map) of view i."""
+        view = self.views[i]
+        image = read_image(Path(view.image_path))
+        W, H = self.size
+        if image.shape[:2] != (H, W):
+            interp = cv2.INTER_AREA if image.shape[1] > W else cv2.INTER_LINEAR
+            image = cv2.resize(image, (W, H), interpolation=interp)
+        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float().div(255).to(self.device)
+        return image, self.teacher({"image": x})
+
+    def global_input(self, pred: dict):
+        key = self.global_model.input_key if self.global_model is not None else "dense_descriptors"
+        if key == "dense_descriptors":
+            return pred["dense_descriptors"][0].float().cpu().numpy()
+        valid = pred["scores"][0] > 0
+        return pred["descriptors"][0][:, valid].float().cpu().numpy()
+
+    def set_global_model(self, model: GlobalModel):
+        self.global_model = model
+        for rec in self._cache.values():
+            rec["global"] = self._global_descriptor(rec["_input"])
+
+    def _global_descriptor(self, x):
+        return torch.from_numpy(self.global_model([x])[0]).to(self.device)
+
+    def record(self, i: int) -> dict:
+        i = int(i)
+        if i in self._cache:
+            self._cache.move_to_end(i)
+            return self._cache[i]
+        image, pred = self.teacher_outputs(i)
+        view = self.views[i]
+        camera = self.camera(i)
+        W, H = self.size
+        xyz = np.asarray(view.world_xyz(), np.float32)
+        if xyz.shape[:2] != (H, W):
+            xyz = resize_nearest(xyz, W, H)
+        src = SourceView.from_arrays(image, xyz, camera, view.cam_from_world, pred, name=view.name,
+                                     device=self.device)
+        x = self.global_input(pred)
+        rec = {"source": src, "dense": pred["dense_descriptors"][0].float(), "camera": camera,
+               "cam_from_world": np.asarray(view.cam_from_world, np.float64), "_input": x,
+               "global": None if self.global_model is None else self._global_descriptor(x)}
+        self._cache[i] = rec
+        while len(self._cache) > self.max_cached:
+            self._cache.popitem(last=False)
+        return rec
+
+
+def neighbour_candidates(frames: FrameSet, i: int, allowed: np.ndarray, window: Optional[int],
+                         max_distance: float, min_cos: float, pool: int) -> np.ndarray:
+    """Indices (<= pool,) of the frames a target i may take sources from: same group, within ``window``
+    positions, among ``allowed`` (bool mask), accepted by select_sources; never i itself. Empty if none."""
+    ok = allowed & (frames.groups == frames.groups[i])
+    if window is not None:
+        ok &= np.abs(frames.orders - frames.orders[i]) <= window
+    ok[i] = False
+    cand = np.flatnonzero(ok)
+    if len(cand) == 0:
+        return cand
+    try:
+        sel = select_sources(frames.poses[i], frames.poses[cand], k=pool, max_distance=max_distance,
+                             min_cos=min_cos, target_name=frames.views[i].name)
+    except ValueError:
+        return np.zeros(0, np.int64)
+    return cand[sel]
+
+
+def sample_sources(rng: np.random.Generator, candidates: np.ndarray, k: int) -> list[int]:
+    """k sources drawn uniformly without replacement among the candidates (all of them if fewer)."""
+    if len(candidates) <= k:
+        return [int(c) for c in candidates]
+    return [int(c) for c in rng.choice(candidates, k, replace=False)]
+
+
+# ---------------------------------------------------------------------------------------------
+# Batches and the loss
+
+
+def make_batch(frames: FrameSet, targets: Sequence[int], sources: Sequence[Sequence[int]], render_conf: dict) -> dict:
+    """Render the sources into the targets and stack what RenderNet and the loss need.
+
+    Returns image (B, 3, 8h, 8w), image_mask (B, 1, 8h, 8w), features (B, n, h, w), feature_mask (B, 1, h, w),
+    target_dense (B, n, h, w), target_global (B, m) (if a global model is set).
+    """
+    recs = [frames.record(t) for t in targets]
+    srcs = [[frames.record(s)["source"] for s in ss] for ss in sources]
+    out = render_batch([r["camera"] for r in recs], [r["cam_from_world"] for r in recs], srcs, render_conf)
+    image = torch.stack([o["image"] for o in out])
+    image_mask = torch.stack([o["image_mask"] for o in out])[:, None].float()
+    features = torch.stack([o["features"] for o in out]).float()
+    feature_mask = torch.stack([o["feature_mask"] for o in out])[:, None].float()
+    h, w = features.shape[-2:]
+    if image.shape[-2:] != (8 * h, 8 * w):  # XFeat's network size (see the module docstring)
+        image = F.interpolate(image, (8 * h, 8 * w), mode="bilinear", align_corners=False)
+        image_mask = F.interpolate(image_mask, (8 * h, 8 * w), mode="nearest")
+        image = image * image_mask
+    dense = torch.stack([r["dense"] for r in recs])
+    if dense.shape[-2:] != (h, w):
+        raise ValueError(f"teacher map {tuple(dense.shape[-2:])} and rendered grid {(h, w)} differ: use "
+                         f"render conf feature_grid 'xfeat'")
+    batch = {"image": image, "image_mask": image_mask, "features": features, "feature_mask": feature_mask,
+             "target_dense": dense}
+    if all(r["global"] is not None for r in recs):
+        batch["target_global"] = torch.stack([r["global"] for r in recs]).float()
+    return batch
+
+
+def distillation_loss(pred: dict, batch: dict, conf: dict) -> dict:
+    """Global, local and total distillation losses (scalars) of RenderNet's outputs on a batch.
+
+    global: mean over the batch of || G - g ||^2 (both L2-normalised); local: || L - D ||^2 summed over channels,
+    averaged over the cells of the mask M (feature_mask dilated by ``mask_dilation`` cells), L and D L2-normalised
+    per cell first with ``normalize_local``. conf: the ``loss`` section.
+    """
+    conf = {**default_conf["loss"], **(conf or {})}
+    g = ((pred["global_descriptor"].float() - batch["target_global"].float()) ** 2).sum(-1).mean()
+    M = batch["feature_mask"].float()
+    r = int(conf["mask_dilation"])
+    if r > 0:
+        M = F.max_pool2d(M, 2 * r + 1, stride=1, padding=r)
+    p, t = pred["dense_descriptors"].float(), batch["target_dense"].float()
+    if conf["normalize_local"]:
+        p, t = F.normalize(p, dim=1), F.normalize(t, dim=1)
+    cell = ((p - t) ** 2).sum(1, keepdim=True)
+    loc = (cell * M).sum() / M.sum().clamp(min=1.0)
+    total = conf["global_weight"] * g + conf["local_weight"] * loc
+    return {"total": total, "global": g, "local": loc}
+
+
+# ---------------------------------------------------------------------------------------------
+# Stages: frames, splits, the global teacher, the model
+
+
+def _scannet_frames(conf: dict):
+    d = conf["data"]
+    root = Path(d["scannet_dir"])
+    if not root.exists() and d.get("synthetic"):
+        from .datasets import synthetic
+        syn = dict(d["synthetic"])
+        logger.info("Generating the synthetic dataset (%s) for %s.", syn, root)
+        synthetic.main(root.parent, preset=syn.get("preset", "demo"), seed=int(syn.get("seed", 0)))
+    scenes = list_scenes(root)
+    views, groups, orders = [], [], []
+    for g, scene in enumerate(scenes):
+        ids = scene.frame_ids()[:: int(d["frame_step"])]
+        if d["max_frames_per_scene"]:
+            ids = ids[: int(d["max_frames_per_scene"])]
+        for o, i in enumerate(ids):
+            views.append(scene.view(i)); groups.append(g); orders.append(o)
+    groups, orders = np.asarray(groups), np.asarray(orders)
+    if d["val_split"] == "scenes":
+        names = [s.name for s in scenes]
+        val_names = d["val_scenes"] or names[len(names) - int(d["val_num_scenes"]):]
+        unknown = set(val_names) - set(names)
+        if unknown:
+            raise ValueError(f"data.val_scenes {sorted(unknown)} are not scenes of {root} ({names})")
+        if len(val_names) >= len(names):
+            raise ValueError(f"data.val_split 'scenes': {root} has {len(names)} scene(s), none would be left "
+                             "for training; use val_split 'frames'")
+        is_val = np.isin(np.asarray(names)[groups], val_names)
+        val_sources = is_val  # a held-out scene is rendered from its own frames
+    elif d["val_split"] == "frames":
+        is_val = orders % int(d["val_frame_every"]) == int(d["val_frame_every"]) // 2
+        val_sources = ~is_val  # held-out frames are rendered from the training frames
+    else:
+        raise ValueError(f"data.val_split must be 'scenes' or 'frames', not {d['val_split']!r}")
+    return views, groups, orders, ~is_val, is_val, val_sources
+
+
+def _inloc_frames(conf: dict, cache_dir: Path):
+    from .datasets.inloc import InLocDataset
+    f = conf["finetune"]
+    dataset = InLocDataset(Path(f["dataset_dir"]), cache_dir=cache_dir)
+    names = list(f["names"]) if f["names"] else dataset.database_names(f["floors"])
+    if f["max_cutouts"]:
+        names = names[: int(f["max_cutouts"])]
+    dataset.precompute_poses(names)
+    views = [dataset.database_view(n) for n in names]
+    n = len(views)
+    every = int(f["val_frame_every"])
+    is_val = (np.arange(n) % every == every // 2) if every > 0 else np.zeros(n, bool)
+    return views, np.zeros(n, np.int64), np.arange(n), ~is_val, is_val, ~is_val
+
+
+def _stage_conf(conf: dict, stage: str) -> dict:
+    """data / train settings of a stage (fine-tuning overrides)."""
+    d, t = conf["data"], conf["train"]
+    s = {"image_size": d["image_size"], "num_sources": d["num_sources"], "frame_window": d["frame_window"],
+         "max_distance": d["max_distance"], "min_cos": d["min_cos"], "neighbour_pool": d["neighbour_pool"],
+         "epochs": t["epochs"], "pairs_per_epoch": t["pairs_per_epoch"], "batch_size": t["batch_size"],
+         "lr": t["lr"]}
+    if stage == "finetune":
+        f = conf["finetune"]
+        s.update(frame_window=None, max_distance=f["max_distance"], min_cos=f["min_cos"],
+                 neighbour_pool=f["neighbour_pool"], epochs=f["epochs"], pairs_per_epoch=f["pairs_per_epoch"])
+        for k in ("image_size", "num_sources", "batch_size", "lr"):
+            if f[k] is not None:
+                s[k] = f[k]
+    return s
+
+
+def _global_model(conf: dict, stage: str, stage_dir: Path, frames: FrameSet, fit_idx: np.ndarray,
+                  seed: int, resumed: bool = False) -> GlobalModel:
+    gconf = dict(conf["teachers"]["global"])
+    model_path, fit_max = gconf.pop("model_path", None), gconf.pop("fit_max_frames", 2000)
+    if stage == "finetune" and conf["finetune"]["global_model_path"]:
+        model_path = conf["finetune"]["global_model_path"]
+    saved = stage_dir / GLOBAL_TEACHER
+    if model_path is None and resumed and saved.exists():  # resuming: the targets must not change
+        model_path = saved
+    if model_path is not None:
+        gm = GlobalModel.load(Path(model_path))
+        if gm.kind != gconf["name"]:
+            raise ValueError(f"global teacher {model_path} is a {gm.kind!r} model, the conf names {gconf['name']!r}")
+        logger.info("Global teacher %s loaded from %s (%d dims).", gm.kind, model_path, gm.dim)
+    else:
+        gm = GlobalModel(gconf)
+        idx = np.asarray(fit_idx)
+        if fit_max and len(idx) > int(fit_max):
+            idx = np.sort(np.random.default_rng([seed, 7]).choice(idx, int(fit_max), replace=False))
+        inputs = [frames.record(i)["_input"] for i in tqdm(  # fills the frame cache on the way
+            idx, desc=f"global teacher ({gm.kind})", disable=not conf["train"]["progress"], leave=False)]
+        gm.fitted_on = f"{stage}-" + names_tag([frames.views[i].name for i in idx])
+        gm.fit(inputs)
+        logger.info("Global teacher %s fitted on %d %s frames (%d dims).", gm.kind, len(idx), stage, gm.dim)
+    if not saved.exists() or Path(model_path or "") != saved:
+        gm.save(saved)
+    frames.set_global_model(gm)
+    return gm
+
+
+def build_model(conf: dict, local_teacher, gm: GlobalModel, descriptor_dim: int) -> RenderNet:
+    mconf = dict(conf["model"])
+    mconf["descriptor_dim"] = descriptor_dim
+    mconf["global_dim"] = gm.dim
+    if gm.kind == "gem" and "global_head_dim" not in conf["model"]:
+        mconf["global_head_dim"] = gm.projection.shape[1]  # the teacher's shape: the whitening fits the FC
+    model = RenderNet(mconf)
+    return model
+
+
+def init_heads(conf: dict, model: RenderNet, local_teacher, gm: GlobalModel, local_only: bool = False):
+    if not conf["init_heads"]:
+        return
+    local = xfeat_descriptor_head(local_teacher) if conf["teachers"]["local"]["name"] == "xfeat" else None
+    glob = None
+    if not local_only and gm.kind == "gem" and model.conf["global_head_dim"] == gm.projection.shape[1] \
+            and not model.conf["residual_global"]:
+        glob = whitening_head(gm)
+    model.init_heads_from_teacher(local, glob, freeze=conf["freeze_heads"])
+
+
+def _teacher_names(conf: dict) -> dict:
+    return {"local": conf["teachers"]["local"]["name"], "global": conf["teachers"]["global"]["name"]}
+
+
+def _device(conf: dict) -> torch.device:
+    d = conf["train"]["device"]
+    if d == "auto":
+        d = "cuda" if torch.cuda.is_available() else "cpu"
+    return torch.device(d)
+
+
+def _write_log(path: Path, log: dict):
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(log, indent=1))
+    tmp.replace(path)
+
+
+def _mean(sums: dict) -> dict:
+    n = max(sums.get("n", 0), 1)
+    return {k: v / n for k, v in sums.items() if k != "n"}
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+
+
+def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: torch.device, resume: bool,
+                init: Optional[Path] = None) -> Path:
+    """Run (or resume) one stage; returns its checkpoint_last.pt."""
+    stage_dir = Path(stage_dir)
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    seed = int(conf["seed"])
+    sid = STAGES[stage]
+    sc = _stage_conf(conf, stage)
+    names = _teacher_names(conf)
+    ckpt_path = stage_dir / CHECKPOINT
+    state = None
+    if resume and ckpt_path.exists():
+        state = load_checkpoint(ckpt_path, names)  # a teacher mismatch raises here, before any work
+        logger.info("Resuming %s from %s (step %d).", stage, ckpt_path, state["step"])
+    elif ckpt_path.exists():
+        logger.warning("%s exists: starting the %s stage over (pass resume=True / --resume to continue).",
+                       ckpt_path, stage)
+    init_ckpt = None
+    if state is None and init is not None:
+        init_ckpt = load_checkpoint(init, names)
+    seed_everything(seed + sid)
+
+    # Frames and pairs.
+    if stage == "pretrain":
+        views, groups, orders, train_m, val_m, val_src = _scannet_frames(conf)
+    else:
+        views, groups, orders, train_m, val_m, val_src = _inloc_frames(conf, stage_dir)
+    frames = FrameSet(views, groups, orders, sc["image_size"], local_teacher, device, conf["cache"]["max_frames"])
+    cand = {}
+    for split, tmask, smask in (("train", train_m, train_m), ("val", val_m, val_src)):
+        cand[split] = {int(i): c for i in np.flatnonzero(tmask)
+                       if len(c := neighbour_candidates(frames, int(i), smask, sc["frame_window"], sc["max_distance"],
+                                                        sc["min_cos"], sc["neighbour_pool"]))}
+    train_targets = np.asarray(sorted(cand["train"]), np.int64)
+    val_targets = np.asarray(sorted(cand["val"]), np.int64)
+    if len(train_targets) == 0:
+        raise ValueError(f"{stage}: no training target has a neighbour within {sc['max_distance']} m "
+                         f"(min_cos {sc['min_cos']}, frame_window {sc['frame_window']}) among {len(frames)} frames")
+    logger.info("%s: %d frames, %d training and %d validation targets with sources.", stage, len(frames),
+                len(train_targets), len(val_targets))
+
+    # Teachers and model.
+    gm = _global_model(conf, stage, stage_dir, frames, train_targets, seed, resumed=state is not None)
+    names["global_fitted_on"] = gm.fitted_on
+    n = frames.record(int(train_targets[0]))["dense"].shape[0]
+    model = build_model(conf, local_teacher, gm, n)
+    if state is not None:
+        model.load_state_dict(state["model"])
+        for f in state.get("frozen", []):
+            model._freeze(f)
+    else:
+        if init_ckpt is not None:
+            own = model.state_dict()
+            keep = {k: v for k, v in init_ckpt["model"].items() if k in own and own[k].shape == v.shape
+                    and not (k.startswith("fc.") and gm.kind == "gem" and conf["init_heads"])}
+            dropped = sorted(set(init_ckpt["model"]) - set(keep))
+            model.load_state_dict(keep, strict=False)
+            logger.info("%s: initialised from %s%s.", stage, init, f" (re-initialised {dropped})" if dropped else "")
+        init_heads(conf, model, local_teacher, gm)
+    model = model.to(device).train()
+    opt = torch.optim.Adam(model.trainable_parameters(), lr=float(sc["lr"]),
+                           weight_decay=float(conf["train"]["weight_decay"]))
+    use_amp = bool(conf["train"]["amp"]) and device.type == "cuda"
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+
+    B = int(sc["batch_size"])
+    steps_per_epoch = max(1, math.ceil(int(sc["pairs_per_epoch"]) / B))
+    total = int(sc["epochs"]) * steps_per_epoch
+    step, log, sums, best = 0, {"stage": stage, "epochs": []}, {"n": 0}, float("inf")
+    if state is not None:
+        if state.get("optimizer") is not None:
+            opt.load_state_dict(state["optimizer"])
+        ex = state["extra"]
+        if ex.get("scaler") and use_amp:
+            scaler.load_state_dict(ex["scaler"])
+        step, log, sums, best = int(state["step"]), ex["log"], dict(ex["epoch_sums"]), float(ex["best_val"])
+        set_rng_state(ex["rng"])
+    log.update(steps_per_epoch=steps_per_epoch, total_steps=total, teachers=names,
+               train_targets=len(train_targets), val_targets=len(val_targets))
+
+    # Fixed validation pairs.
+    vrng = np.random.default_rng([seed, sid, 10**6])
+    vt = val_targets if len(val_targets) else train_targets[:0]
+    vt = vt[vrng.permutation(len(vt))][: int(conf["train"]["val_pairs"])] if len(vt) else vt
+    val_pairs = [(int(t), sample_sources(vrng, cand["val"][int(t)], sc["num_sources"])) for t in vt]
+
+    def batch_of(epoch: int, b: int):
+        order_rng = np.random.default_rng([seed, sid, epoch])
+        reps = math.ceil(steps_per_epoch * B / len(train_targets))
+        order = np.concatenate([order_rng.permutation(train_targets) for _ in range(reps)])
+        tg = order[b * B:(b + 1) * B]
+        brng = np.random.default_rng([seed, sid, epoch, b])
+        return [int(t) for t in tg], [sample_sources(brng, cand["train"][int(t)], sc["num_sources"]) for t in tg]
+
+    def forward(batch):
+        with torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
+            pred = model(batch)
+        return distillation_loss(pred, batch, conf["loss"])
+
+    @torch.no_grad()
+    def validate():
+        if not val_pairs:
+            return None
+        model.eval()
+        vs = {"n": 0}
+        for k in range(0, len(val_pairs), B):
+            chunk = val_pairs[k:k + B]
+            losses = forward(make_batch(frames, [t for t, _ in chunk], [s for _, s in chunk], conf["render"]))
+            for key, v in losses.items():
+                vs[key] = vs.get(key, 0.0) + float(v) * len(chunk)
+            vs["n"] += len(chunk)
+        model.train()
+        return _mean(vs)
+
+    def checkpoint(path=ckpt_path):
+        extra = {"stage": stage, "log": log, "epoch_sums": sums, "best_val": best, "rng": rng_state(),
+                 "scaler": scaler.state_dict() if use_amp else None, "total_steps": total}
+        save_checkpoint(path, model, conf, names, opt, step, extra)
+
+    stop = conf["train"]["max_steps"]
+    stop = total if stop is None else min(total, int(stop))
+    bar = tqdm(total=total, initial=step, desc=stage, disable=not conf["train"]["progress"], dynamic_ncols=True)
+    t0 = time.time()
+    while step < stop:
+        epoch, b = divmod(step, steps_per_epoch)
+        targets, sources = batch_of(epoch, b)
+        batch = make_batch(frames, targets, sources, conf["render"])
+        losses = forward(batch)
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(losses["total"]).backward()
+        if conf["train"]["grad_clip"]:
+            scaler.unscale_(opt)
+            torch.nn.utils.clip_grad_norm_(model.trainable_parameters(), float(conf["train"]["grad_clip"]))
+        scaler.step(opt)
+        scaler.update()
+        step += 1
+        losses = {k: float(v.detach()) for k, v in losses.items()}
+        for key, v in losses.items():
+            sums[key] = sums.get(key, 0.0) + v
+        sums["n"] += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{losses['total']:.4f}", glob=f"{losses['global']:.4f}", local=f"{losses['local']:.4f}")
+        if step % steps_per_epoch == 0:  # end of an epoch
+            val = validate()
+            entry = {"epoch": epoch, "step": step, **{f"train_{k}": v for k, v in _mean(sums).items()},
+                     **({f"val_{k}": v for k, v in val.items()} if val else {}),
+                     "seconds": time.time() - t0}
+            log["epochs"].append(entry)
+            logger.info("%s epoch %d: %s", stage, epoch,
+                        ", ".join(f"{k} {v:.4f}" for k, v in entry.items() if k.startswith(("train_", "val_"))))
+            sums = {"n": 0}
+            if val is not None and val["total"] < best:
+                best = val["total"]
+                checkpoint(stage_dir / BEST)
+            checkpoint()
+            _write_log(stage_dir / LOG, log)
+        elif step % int(conf["train"]["checkpoint_every"]) == 0 or step == stop:
+            checkpoint()
+    bar.close()
+    if not ckpt_path.exists() or (state is not None and step == int(state["step"])):
+        checkpoint()
+    _write_log(stage_dir / LOG, log)
+    return ckpt_path
+
+
+def main(conf: dict, output_dir, resume: bool = False, finetune_dir=None) -> Path:
+    """Pretrain (``data.scannet_dir``) and / or fine-tune (``finetune.dataset_dir`` or ``finetune_dir``).
+
+    Returns the last stage's ``checkpoint_last.pt``.
+    """
+    conf = load_conf(conf)
+    if finetune_dir is not None:
+        conf["finetune"]["dataset_dir"] = str(finetune_dir)
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    stages = [s for s, on in (("pretrain", conf["data"]["scannet_dir"]), ("finetune", conf["finetune"]["dataset_dir"]))
+              if on]
+    if not stages:
+        raise ValueError("train: nothing to do: set data.scannet_dir (pretraining) and / or finetune.dataset_dir")
+    if conf["train"]["num_threads"]:
+        torch.set_num_threads(int(conf["train"]["num_threads"]))
+    device = _device(conf)
+    (output_dir / "train_conf.yaml").write_text(yaml.safe_dump(conf, sort_keys=False))
+    lconf = {**conf["teachers"]["local"], "dense": True, "normalize_dense": False}
+    local_teacher = get_model(lconf["name"])(lconf).eval().to(device)
+    last = Path(conf["finetune"]["init"]) if conf["finetune"]["init"] else None
+    for stage in stages:
+        init = last if stage == "finetune" else None
+        last = train_stage(stage, conf, output_dir / stage, local_teacher, device, resume, init)
+    return last
+
+
+def _parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--conf", type=Path, required=True, help="YAML training conf (see confs/train_*.yaml)")
+    p.add_argument("--output", type=Path, default=Path("outputs/train"), help="output folder")
+    p.add_argument("--resume", action="store_true", help="continue from the stages' checkpoint_last.pt")
+    p.add_argument("--finetune", type=Path, default=None, metavar="DATASET_DIR",
+                   help="fine-tune on this InLoc-layout database (after pretraining if data.scannet_dir is set)")
+    p.add_argument("--scannet", type=Path, default=None, help="override data.scannet_dir")
+    p.add_argument("--no-pretrain", action="store_true", help="skip pretraining (fine-tune only)")
+    return p.parse_args(argv)
+
+
+if __name__ == "__main__":
+    args = _parse_args()
+    conf = load_conf(args.conf)
+    if args.scannet is not None:
+        conf["data"]["scannet_dir"] = str(args.scannet)
+    if args.no_pretrain:
+        conf["data"]["scannet_dir"] = None
+    print(main(conf, args.output, resume=args.resume, finetune_dir=args.finetune))

@@ -1,0 +1,129 @@
+"""Distillation training: the loss falls on a fixed batch, checkpoints, exact resume, fine-tuning sources, teachers."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hloc_rendernet import train as T
+from hloc_rendernet.datasets import synthetic as S
+from hloc_rendernet.datasets.inloc import parse_cutout_name
+from hloc_rendernet.rendernet import load_checkpoint
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return S.main(tmp_path_factory.mktemp("train") / "tiny", preset="tiny", seed=0)
+
+
+def _conf(dataset, **train):
+    return {"data": {"scannet_dir": str(dataset / "scannet"), "image_size": [160, 120], "val_split": "frames",
+                     "num_sources": 3},
+            "teachers": {"local": {"max_keypoints": 256}},
+            "train": {"epochs": 2, "pairs_per_epoch": 2, "batch_size": 2, "val_pairs": 2, "progress": False,
+                      "checkpoint_every": 1, **train}}
+
+
+def _params(path):
+    return torch.load(path, weights_only=True)["model"]
+
+
+def test_fixed_batch_losses_decrease(dataset, tmp_path):
+    conf = T.load_conf(_conf(dataset))
+    teacher = T.get_model("xfeat")({**conf["teachers"]["local"], "dense": True}).eval()
+    views, groups, orders, train_m, *_ = T._scannet_frames(conf)
+    frames = T.FrameSet(views, groups, orders, (160, 120), teacher, "cpu")
+    targets = [int(i) for i in np.flatnonzero(train_m)[:2]]
+    cands = [T.neighbour_candidates(frames, t, train_m, 10, 1.5, 0.5, 8) for t in targets]
+    assert all(len(c) and t not in c for t, c in zip(targets, cands))
+    gm = T._global_model(conf, "pretrain", tmp_path, frames, np.flatnonzero(train_m), 0)
+    torch.manual_seed(0)
+    model = T.build_model(conf, teacher, gm, 64)
+    T.init_heads(conf, model, teacher, gm)
+    assert {"head", "fc"} <= set(model.frozen_modules())
+    batch = T.make_batch(frames, targets, [list(c[:3]) for c in cands], {})
+    assert batch["image"].shape[-2:] == (96, 160)  # XFeat's network size of 160 x 120
+    assert batch["features"].shape == batch["target_dense"].shape == (2, 64, 12, 20)
+    opt = torch.optim.Adam(model.trainable_parameters(), lr=1e-3)
+    model.train()
+    history = []
+    for _ in range(6):
+        losses = T.distillation_loss(model(batch), batch, conf["loss"])
+        opt.zero_grad()
+        losses["total"].backward()
+        opt.step()
+        history.append((float(losses["global"].detach()), float(losses["local"].detach())))
+    (g0, l0), (g1, l1) = history[0], history[-1]
+    assert g1 < g0 and l1 < l0, history
+
+
+def test_checkpoint_and_exact_resume(dataset, tmp_path):
+    # Uninterrupted: 2 epochs x 1 step = 2 steps.
+    full = T.main(_conf(dataset), tmp_path / "full")
+    ckpt = torch.load(full, weights_only=True)
+    assert ckpt["step"] == 2 and ckpt["conf"]["data"]["image_size"] == [160, 120]
+    assert ckpt["teachers"]["local"] == "xfeat" and ckpt["teachers"]["global"] == "gem"
+    assert ckpt["optimizer"] is not None and isinstance(ckpt["extra"]["rng"]["torch"], torch.Tensor)
+    log = json.loads((tmp_path / "full" / "pretrain" / T.LOG).read_text())
+    assert len(log["epochs"]) == 2 and all("val_total" in e and "train_local" in e for e in log["epochs"])
+    assert (tmp_path / "full" / "pretrain" / T.BEST).exists()
+    # Interrupted after 1 step, then resumed.
+    part = T.main(_conf(dataset, max_steps=1), tmp_path / "part")
+    assert torch.load(part, weights_only=True)["step"] == 1
+    resumed = T.main(_conf(dataset), tmp_path / "part", resume=True)
+    assert torch.load(resumed, weights_only=True)["step"] == 2
+    a, b = _params(full), _params(resumed)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    log_b = json.loads((tmp_path / "part" / "pretrain" / T.LOG).read_text())
+    assert [e["train_total"] for e in log_b["epochs"]] == [e["train_total"] for e in log["epochs"]]
+
+    # A checkpoint whose teacher does not match: a clear error.
+    bad = _conf(dataset)
+    bad["teachers"]["global"] = {"name": "vlad"}
+    with pytest.raises(ValueError, match="teachers"):
+        T.main(bad, tmp_path / "full", resume=True)
+    with pytest.raises(ValueError, match="teachers"):
+        load_checkpoint(full, {"local": "superpoint"})
+
+
+def test_finetune_never_uses_target_as_source(dataset, tmp_path, monkeypatch):
+    from hloc_rendernet.datasets.inloc import InLocDataset
+    db = InLocDataset(dataset)
+    first_scan = parse_cutout_name(db.database_names(["DUC1"])[0]).scan
+    names = [n for n in db.database_names(["DUC1"])
+             if parse_cutout_name(n).scan == first_scan and parse_cutout_name(n).pitch == 0]
+    assert len(names) == 12
+    seen = []
+    make_batch = T.make_batch
+
+    def spy(frames, targets, sources, render_conf):
+        seen.extend((frames.views[t].name, [frames.views[s].name for s in ss]) for t, ss in zip(targets, sources))
+        return make_batch(frames, targets, sources, render_conf)
+
+    monkeypatch.setattr(T, "make_batch", spy)
+    conf = _conf(dataset)
+    conf["data"]["scannet_dir"] = None
+    conf["finetune"] = {"names": names, "val_frame_every": 4, "epochs": 1, "pairs_per_epoch": 4,
+                        "min_cos": 0.8, "max_distance": 0.5}
+    out = T.main(conf, tmp_path / "ft", finetune_dir=dataset)
+    assert out == tmp_path / "ft" / "finetune" / T.CHECKPOINT
+    ckpt = load_checkpoint(out, {"local": "xfeat", "global": "gem"})
+    assert ckpt["extra"]["stage"] == "finetune"
+    assert len(seen) >= 4
+    for target, sources in seen:
+        assert sources and target not in sources
+        # yaw neighbours of the same scan (cos >= 0.8: 30 degrees apart)
+        ty = parse_cutout_name(target).yaw
+        assert all(min(abs(parse_cutout_name(s).yaw - ty), 360 - abs(parse_cutout_name(s).yaw - ty)) == 30
+                   for s in sources)

@@ -94,6 +94,7 @@ from .extract_features import load_image, read_image
 from .io import FormatError, clean_partial, list_h5_names, open_h5, write_group
 from .render import SourceView, render, select_sources
 from .rendernet import load_checkpoint, load_model
+from .rendernet import network_inputs as rendernet_inputs
 from .teachers.base_model import BaseModel
 from .teachers.global_descriptors import GlobalModel
 from .teachers.xfeat import XFeat, sample_dense_descriptors
@@ -182,24 +183,9 @@ def load_render_image_net(path, expected_teachers=None, map_location="cpu") -> t
 
 
 def network_inputs(rendered: dict, camera: dict) -> dict:
-    """RenderNet's batched input from one :func:`render` output.
-
-    The feature grid (h, w) fixes the network size (8h, 8w) (the teacher's: sides rounded down to multiples
-    of 32); I_p is resized to it bilinearly (as XFeat resizes a real image), its mask by nearest neighbour, and
-    I_p is zeroed outside the mask (what ``train.make_batch`` does). Returns ``image`` (1, 3, 8h, 8w), ``image_mask`` (1, 1, 8h, 8w), ``features`` (1, n, h, w),
-    ``feature_mask`` (1, 1, h, w) and ``size`` (W, H) of the virtual image.
-    """
-    W, H = int(camera["width"]), int(camera["height"])
-    feats = rendered["features"][None].float()
-    h, w = feats.shape[-2:]
-    image = rendered["image"][None].float()
-    mask = rendered["image_mask"][None, None].float()
-    if (8 * h, 8 * w) != (H, W):
-        image = F.interpolate(image, (8 * h, 8 * w), mode="bilinear", align_corners=False)
-        mask = F.interpolate(mask, (8 * h, 8 * w), mode="nearest")
-        image = image * mask
-    return {"image": image, "image_mask": mask, "features": feats,
-            "feature_mask": rendered["feature_mask"][None, None].float(), "size": (W, H)}
+    """RenderNet's input (batch of one) from one render, with ``size`` (W, H) of the virtual image;
+    see :func:`rendernet.network_inputs`."""
+    return {**rendernet_inputs([rendered]), "size": (int(camera["width"]), int(camera["height"]))}
 
 
 def _ensure_file(path: Path, what: str) -> Path:

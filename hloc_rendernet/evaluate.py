@@ -63,7 +63,7 @@ def markdown_table(rows: dict[str, dict], thresholds=THRESHOLDS) -> str:
     """rows: {row name: evaluate() output} -> markdown table, one column per floor."""
     groups = sorted({g for r in rows.values() for g in r}, key=lambda g: (g == "all", g))
     thr = " / ".join(f"{t:g} m, {r:g}°" for t, r in thresholds)
-    lines = [f"| Method | " + " | ".join(f"{g} ({thr})" for g in groups) + " |",
+    lines = ["| Method | " + " | ".join(f"{g} ({thr})" for g in groups) + " |",
              "|---|" + "---|" * len(groups)]
     for name, res in rows.items():
         cells = [" / ".join(f"{x:.1f}" for x in res[g]["recall"]) if g in res else "-" for g in groups]

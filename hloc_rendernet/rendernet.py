@@ -400,6 +400,26 @@ def whitening_head(global_model) -> tuple[torch.Tensor, torch.Tensor]:
 # Checkpoints
 
 
+def network_inputs(renders: list[dict]) -> dict:
+    """RenderNet's batched input from render.py outputs of same-size targets.
+
+    The feature grid (h, w) fixes the network size (8h, 8w) (the teacher's: sides rounded down
+    to multiples of 32); I_p is resized to it bilinearly (as XFeat resizes a real image), its
+    mask by nearest neighbour, and I_p is zeroed outside the mask. Returns ``image`` (B, 3, 8h, 8w),
+    ``image_mask`` (B, 1, 8h, 8w), ``features`` (B, n, h, w), ``feature_mask`` (B, 1, h, w).
+    """
+    image = torch.stack([r["image"] for r in renders]).float()
+    image_mask = torch.stack([r["image_mask"] for r in renders])[:, None].float()
+    features = torch.stack([r["features"] for r in renders]).float()
+    feature_mask = torch.stack([r["feature_mask"] for r in renders])[:, None].float()
+    h, w = features.shape[-2:]
+    if image.shape[-2:] != (8 * h, 8 * w):
+        image = F.interpolate(image, (8 * h, 8 * w), mode="bilinear", align_corners=False)
+        image_mask = F.interpolate(image_mask, (8 * h, 8 * w), mode="nearest")
+        image = image * image_mask
+    return {"image": image, "image_mask": image_mask, "features": features, "feature_mask": feature_mask}
+
+
 def _plain(x, where: str = "value"):
     """x with tuples as lists and numpy values as Python / torch values; TypeError on anything else."""
     if x is None or isinstance(x, (bool, int, float, str)):

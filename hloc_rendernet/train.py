@@ -91,11 +91,10 @@ from .extract_features import read_image
 from .extract_global import names_tag
 from .geometry import scale_camera
 from .render import SourceView, render_batch, select_sources
-from .rendernet import (RenderNet, load_checkpoint, save_checkpoint, whitening_head,
+from .rendernet import (RenderNet, load_checkpoint, network_inputs, save_checkpoint, whitening_head,
                         xfeat_descriptor_head)
 from .teachers import get_model
 from .teachers.global_descriptors import GlobalModel
-from .teachers.xfeat import network_size
 
 CHECKPOINT = "checkpoint_last.pt"
 BEST = "checkpoint_best.pt"
@@ -350,21 +349,13 @@ def make_batch(frames: FrameSet, targets: Sequence[int], sources: Sequence[Seque
     recs = [frames.record(t) for t in targets]
     srcs = [[frames.record(s)["source"] for s in ss] for ss in sources]
     out = render_batch([r["camera"] for r in recs], [r["cam_from_world"] for r in recs], srcs, render_conf)
-    image = torch.stack([o["image"] for o in out])
-    image_mask = torch.stack([o["image_mask"] for o in out])[:, None].float()
-    features = torch.stack([o["features"] for o in out]).float()
-    feature_mask = torch.stack([o["feature_mask"] for o in out])[:, None].float()
-    h, w = features.shape[-2:]
-    if image.shape[-2:] != (8 * h, 8 * w):  # XFeat's network size (see the module docstring)
-        image = F.interpolate(image, (8 * h, 8 * w), mode="bilinear", align_corners=False)
-        image_mask = F.interpolate(image_mask, (8 * h, 8 * w), mode="nearest")
-        image = image * image_mask
+    batch = network_inputs(out)  # at XFeat's network size (see the module docstring)
+    h, w = batch["features"].shape[-2:]
     dense = torch.stack([r["dense"] for r in recs])
     if dense.shape[-2:] != (h, w):
         raise ValueError(f"teacher map {tuple(dense.shape[-2:])} and rendered grid {(h, w)} differ: use "
                          f"render conf feature_grid 'xfeat'")
-    batch = {"image": image, "image_mask": image_mask, "features": features, "feature_mask": feature_mask,
-             "target_dense": dense}
+    batch["target_dense"] = dense
     if all(r["global"] is not None for r in recs):
         batch["target_global"] = torch.stack([r["global"] for r in recs]).float()
     return batch

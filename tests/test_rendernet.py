@@ -9,13 +9,7 @@ from hloc_rendernet.rendernet import (RenderNet, load_checkpoint, load_model, sa
                                       xfeat_descriptor_head)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: steadier and faster than two on a shared 2-core machine for these small inputs."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _batch(n, H, W, B=2, seed=0, keypoints=0):

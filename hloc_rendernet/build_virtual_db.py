@@ -91,7 +91,7 @@ from tqdm import tqdm
 from . import logger
 from . import virtual_views as vv
 from .extract_features import load_image, read_image
-from .io import FormatError, clean_partial, list_h5_names, open_h5, write_group
+from .io import FormatError, clean_partial, list_h5_names, open_h5, require_file, write_group
 from .render import SourceView, render, select_sources
 from .rendernet import load_checkpoint, load_model
 from .rendernet import network_inputs as rendernet_inputs
@@ -186,13 +186,6 @@ def network_inputs(rendered: dict, camera: dict) -> dict:
     """RenderNet's input (batch of one) from one render, with ``size`` (W, H) of the virtual image;
     see :func:`rendernet.network_inputs`."""
     return {**rendernet_inputs([rendered]), "size": (int(camera["width"]), int(camera["height"]))}
-
-
-def _ensure_file(path: Path, what: str) -> Path:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{what} not found: {path}")
-    return path
 
 
 def _reference(path: Path, what: str, keys) -> dict:
@@ -492,8 +485,8 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     if mode not in MODES:
         raise ValueError(f"Unknown mode {mode!r} (expected one of {MODES})")
     features, global_features, outputs = Path(features), Path(global_features), Path(outputs)
-    _ensure_file(features, "features file")
-    _ensure_file(global_features, "global features file")
+    require_file(features, "features file")
+    require_file(global_features, "global features file")
     global_model_path = Path(global_model) if global_model is not None else \
         global_features.with_name(global_features.stem + "-model.npz")
     if not global_model_path.is_file():
@@ -524,7 +517,7 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
         if checkpoint is None:
             raise ValueError(f"mode {mode!r} needs a RenderNet checkpoint (projected mode without one: "
                              "conf projected_global='teacher')")
-        _ensure_file(Path(checkpoint), "RenderNet checkpoint")
+        require_file(Path(checkpoint), "RenderNet checkpoint")
         if (load_checkpoint(checkpoint).get("model_conf") or {}).get("architecture") == "render_image":
             raise ValueError(f"{checkpoint} is a RenderImageNet checkpoint: use it with mode 'render_image'")
         net, ckpt = load_model(checkpoint)

@@ -32,7 +32,8 @@ def names_to_pair_old(name0: str, name1: str) -> str:
     return names_to_pair(name0, name1, separator="_")
 
 
-def _require_file(path: Path, what: str) -> Path:
+def require_file(path: Path, what: str) -> Path:
+    """path, or FileNotFoundError naming what is missing (or not a file) and where."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{what} not found: {path}")
@@ -45,7 +46,7 @@ def open_h5(path: Path, mode: str = "r", what: str = "HDF5 file") -> h5py.File:
     """Open an HDF5 file, turning h5py's opaque errors into ones that name the file."""
     path = Path(path)
     if mode == "r":
-        _require_file(path, what)
+        require_file(path, what)
     try:
         return h5py.File(str(path), mode, libver="latest")
     except OSError as e:
@@ -159,7 +160,7 @@ def read_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.nda
 
 def parse_pairs(path: Path) -> list[tuple[str, str]]:
     """Pairs from a text file, one ``name0 name1`` per line."""
-    path = _require_file(path, "pairs file")
+    path = require_file(path, "pairs file")
     pairs = []
     for i, line in enumerate(path.read_text().splitlines()):
         line = line.strip()
@@ -198,7 +199,7 @@ def write_poses(path: Path, poses: dict[str, np.ndarray]):
 
 def read_poses(path: Path) -> dict[str, np.ndarray]:
     """Results or ground-truth file -> {name: cam_from_world 4 x 4}."""
-    path = _require_file(path, "poses file")
+    path = require_file(path, "poses file")
     poses = {}
     for i, line in enumerate(path.read_text().splitlines()):
         line = line.strip()
@@ -220,7 +221,7 @@ def read_poses(path: Path) -> dict[str, np.ndarray]:
 
 def read_intrinsics(path: Path) -> dict[str, dict]:
     """hloc's ``queries_with_intrinsics.txt``: ``name MODEL w h params...`` -> {name: camera}."""
-    path = _require_file(path, "intrinsics file")
+    path = require_file(path, "intrinsics file")
     cameras = {}
     for i, line in enumerate(path.read_text().splitlines()):
         line = line.strip()

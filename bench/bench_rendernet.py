@@ -132,7 +132,7 @@ def local_descriptors(net, pred: dict, rendered: dict, keypoints: torch.Tensor, 
     fn = getattr(bvdb, "rendernet_local_descriptors", None)
     if fn is None:  # builds that sample RenderNet_L's map only
         return net.sampler(pred["dense_descriptors"], keypoints, size)[0]
-    return fn(net, pred, rendered, keypoints, size, build_conf.get("local_descriptors", "keypoint_residual"))
+    return fn(net, pred, rendered, keypoints, size, build_conf["local_descriptors"])
 
 
 def pick_views(dataset, provider, rng, count: int, min_keypoints: int = 200) -> list[tuple[dict, list[str]]]:

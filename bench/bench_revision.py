@@ -361,6 +361,7 @@ def main(dataset_dir: Optional[Path], features: Path, checkpoints: Sequence[Path
         "split": {**{k: v for k, v in split.items() if k != "names"}, "cutouts": len(split_names),
                   "held_out": len(targets_all)},
         "sources": sources, "num_sources": conf["num_sources"], "px": px, "seed": seed,
+        "local_descriptors": conf["local_descriptors"],
         "targets": done, "skipped": skipped, "keypoints_per_view": float(np.mean(n_kp)),
         "available_per_view": float(np.mean(available)),
         "local": [_local_row(m, **acc[m]) for m in methods],
@@ -419,6 +420,8 @@ if __name__ == "__main__":
     parser.add_argument("--sources", default="all", choices=["all", "train"])
     parser.add_argument("--num_sources", type=int, default=B.default_conf["num_sources"])
     parser.add_argument("--max_distance", type=float, default=B.default_conf["max_distance"])
+    parser.add_argument("--local_descriptors", default=B.default_conf["local_descriptors"], choices=B.LOCAL_DESCRIPTORS,
+                        help="RenderNet_L's descriptors at the projected keypoints (build_virtual_db's conf)")
     parser.add_argument("--px", type=float, default=4.0, help="a match is correct within this many pixels")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
@@ -428,7 +431,8 @@ if __name__ == "__main__":
     res = main(args.dataset, args.features, args.checkpoint, args.label, args.global_features, args.global_model,
                cache_dir=args.cache_dir, floors=args.floors, max_cutouts=args.max_cutouts,
                val_frame_every=args.val_frame_every, max_targets=args.max_targets, sources=args.sources, px=args.px,
-               conf={"num_sources": args.num_sources, "max_distance": args.max_distance}, seed=args.seed)
+               conf={"num_sources": args.num_sources, "max_distance": args.max_distance,
+                     "local_descriptors": args.local_descriptors}, seed=args.seed)
     print(format_tables(res))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

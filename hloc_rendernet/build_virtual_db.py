@@ -36,8 +36,8 @@ projected keypoints (:func:`render.render`), run RenderNet_G / RenderNet_L, and 
 
 Modes (the ablations)
     ``rendernet`` (default): local descriptors from RenderNet_L (``local_descriptors``: by default the
-        keypoint residual, the source's descriptor plus RenderNet_L's change of F_p at the keypoint), global
-        from RenderNet_G.
+        keypoint correction, the source's descriptor plus RenderNet_L's change of F_p at the keypoint, read
+        only where F_p exists), global from RenderNet_G.
     ``projected``: the local descriptors are those projected from the sources without revision (the paper's
         "w/o local": ``render()['descriptors']``, exactly); the global descriptor is still RenderNet_G's (the
         paper removes only the local revision), or with ``projected_global: teacher`` the fitted global model
@@ -96,7 +96,7 @@ from . import virtual_views as vv
 from .extract_features import load_image, read_image
 from .io import FormatError, clean_partial, list_h5_names, open_h5, require_file, write_group
 from .render import SourceView, render, select_sources
-from .rendernet import load_checkpoint, load_model
+from .rendernet import KEYPOINT_FORMS, keypoint_descriptors, load_checkpoint, load_model
 from .rendernet import network_inputs as rendernet_inputs
 from .teachers.base_model import BaseModel
 from .teachers.global_descriptors import GlobalModel
@@ -129,23 +129,29 @@ default_conf = {
     "device": None,             # None: cuda where available
     # rendernet mode, local descriptors: 'keypoint_residual' = normalize(projected + s(L) - s(F_p)), s the
     # teacher's sampler: RenderNet_L's change of the map at the keypoint, applied to the source's own
-    # descriptor (an untrained residual RenderNet returns the projected descriptors exactly); 'dense' = s(L),
-    # RenderNet_L's map alone (blurs the sources' descriptors into cells: fewer correct matches untrained).
-    "local_descriptors": "keypoint_residual",
+    # descriptor (an untrained residual RenderNet returns the projected descriptors exactly);
+    # 'keypoint_correction' = the same with L taken only where F_p exists (m L + (1 - m) F_p, m the feature
+    # mask): s reads a 4 x 4 cell support, so at keypoints near holes s(L) - s(F_p) would carry the head's
+    # synthesised cells into the source's descriptor; 'dense' = s(L), RenderNet_L's map alone (blurs the
+    # sources' descriptors into cells: fewer correct matches untrained).
+    "local_descriptors": "keypoint_correction",
 }
-LOCAL_DESCRIPTORS = ("keypoint_residual", "dense")
+LOCAL_DESCRIPTORS = KEYPOINT_FORMS + ("dense",)
 
 
 def rendernet_local_descriptors(net, pred: dict, rendered: dict, keypoints: torch.Tensor, size,
-                                how: str = "keypoint_residual") -> torch.Tensor:
+                                how: str = "keypoint_correction") -> torch.Tensor:
     """RenderNet_L's descriptors (n, M) of the projected keypoints (1, M, 2) of a render; see ``local_descriptors``."""
     if how not in LOCAL_DESCRIPTORS:
         raise ValueError(f"local_descriptors must be one of {LOCAL_DESCRIPTORS}, not {how!r}")
-    revised = net.sampler(pred["dense_descriptors"], keypoints, size)[0]
+    dense = pred["dense_descriptors"]
     if how == "dense":
-        return revised
-    projected_map = net.sampler(rendered["features"][None].float().to(revised.device), keypoints, size)[0]
-    return F.normalize(rendered["descriptors"].float().to(revised.device) + revised - projected_map, dim=0)
+        return net.sampler(dense, keypoints, size)[0]
+    device = dense.device
+    return keypoint_descriptors(dense, rendered["features"][None].float().to(device),
+                                rendered["feature_mask"][None, None].float().to(device),
+                                rendered["descriptors"][None].float().to(device), keypoints.to(device), size,
+                                how, net.sampler)[0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -620,6 +626,11 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
         net, ckpt = load_model(checkpoint)
         uses_g = global_source == "rendernet_g"
         check_teachers(ckpt, Path(checkpoint), features, fref, gmodel, global_model_path, net.conf, uses_g)
+        trained_form = ((ckpt.get("conf") or {}).get("loss") or {})
+        if mode == "rendernet" and trained_form.get("local_at") == "keypoints" and \
+                trained_form.get("keypoint_form", conf["local_descriptors"]) != conf["local_descriptors"]:
+            logger.warning("%s was trained for local_descriptors %r, the database uses %r.", checkpoint,
+                           trained_form.get("keypoint_form"), conf["local_descriptors"])
         if uses_g:
             target = global_target(ckpt, net.conf, gmodel, conf["global_target"], checkpoint)
             if target == "whitened":

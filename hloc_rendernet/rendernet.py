@@ -411,6 +411,32 @@ def whitening_head(global_model) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 # ---------------------------------------------------------------------------------------------
+# Descriptors at the projected keypoints
+
+KEYPOINT_FORMS = ("keypoint_residual", "keypoint_correction")
+
+
+def keypoint_descriptors(dense: torch.Tensor, features: torch.Tensor, feature_mask: torch.Tensor,
+                         projected: torch.Tensor, keypoints: torch.Tensor, image_size,
+                         form: str = "keypoint_residual", sampler: Callable = sample_dense_descriptors) -> torch.Tensor:
+    """RenderNet_L's revision of the sources' own descriptors at the projected keypoints, (B, n, K) unit.
+
+    ``normalize(projected + s(L') - s(F_p))``, s the teacher's sampler: dense L (B, n, h, w), features F_p
+    (B, n, h, w), feature_mask (B, 1, h, w), projected (B, n, K) the sources' descriptors carried to keypoints
+    (B, K, 2) pixels of an image of size (W, H). form ``keypoint_residual``: L' = L; ``keypoint_correction``:
+    L' = m L + (1 - m) F_p, only RenderNet_L's change where F_p exists. Why the second: s reads a 4 x 4 cell
+    support, so near holes s(L) - s(F_p) carries the head's synthesised cells into the source's descriptor
+    (the untrained network then already moves those keypoints).
+    """
+    if form not in KEYPOINT_FORMS:
+        raise ValueError(f"keypoint descriptor form must be one of {KEYPOINT_FORMS}, not {form!r}")
+    if form == "keypoint_correction":
+        dense = feature_mask * dense + (1 - feature_mask) * features
+    change = sampler(dense, keypoints, image_size) - sampler(features, keypoints, image_size)
+    return F.normalize(projected + change, dim=1)
+
+
+# ---------------------------------------------------------------------------------------------
 # Checkpoints
 
 

@@ -38,7 +38,8 @@ def test_untrained_residual_rendernet_equals_projected(env):
     ckpt = env["ckpt"]  # untrained, RenderNet's default residual L: L = F_p where F_p exists
     assert load_checkpoint(ckpt)["model_conf"]["residual"]
     res = R.main(None, env["clean"] / "feats.h5", [ckpt], ["untrained"], env["clean"] / "global-feats.h5",
-                 dataset=env["dataset"], names=env["db"], val_frame_every=4, max_targets=4, keep_descriptors=True)
+                 dataset=env["dataset"], names=env["db"], val_frame_every=4, max_targets=4, keep_descriptors=True,
+                 conf={"local_descriptors": "keypoint_residual"})
     assert len(res["targets"]) == 4 and res["keypoints_per_view"] > 10
     assert set(res["targets"]) <= set(R.heldout_targets(env["db"], 4))
     assert all(name not in v["sources"] for v in res["per_view"] for name in [v["name"]])  # never the target
@@ -67,3 +68,19 @@ def test_untrained_residual_rendernet_equals_projected(env):
     # the exact comparison is not vacuous (keypoints sit on depth edges, where F_p often has holes nearby)
     assert sum(full) >= 50, full
     assert rows["untrained"]["cos_median"] == pytest.approx(rows[R.PROJECTED]["cos_median"], abs=0.05)
+
+
+def test_untrained_rendernet_equals_projected_everywhere_in_the_correction_form(env):
+    # 'keypoint_correction' reads L only where F_p exists: no synthesised cell reaches a keypoint near a hole
+    kwargs = dict(dataset=env["dataset"], names=env["db"], val_frame_every=4, max_targets=4, keep_descriptors=True)
+    res = R.main(None, env["clean"] / "feats.h5", [env["ckpt"]], ["untrained"], None,
+                 conf={"local_descriptors": "keypoint_correction"}, **kwargs)
+    assert res["local_descriptors"] == "keypoint_correction"
+    near_holes = 0
+    for k in res["descriptors"].values():
+        d = k["descriptors"]
+        np.testing.assert_allclose(d["untrained"], d[R.PROJECTED], atol=1e-5)
+        near_holes += int((~_full_support(k["keypoints"], k["feature_mask"], k["size"])).sum())
+    assert near_holes > 0  # keypoints whose residual form the head's cells would move
+    rows = {r["method"]: r for r in res["local"]}
+    assert rows["untrained"]["correct_per_view"] == pytest.approx(rows[R.PROJECTED]["correct_per_view"])

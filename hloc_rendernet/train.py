@@ -19,15 +19,21 @@ render's ``feature_mask`` (cells that received projected features) dilated by ``
 sources do not cover, so keypoints at its border still get a learned descriptor).
 
 ``loss.local_at: keypoints`` trains the local descriptors in the form the virtual database uses them
-(``local_descriptors: keypoint_residual`` of build_virtual_db): at the target's projected keypoints k (at most
+(``local_descriptors`` of build_virtual_db): at the target's projected keypoints k (at most
 ``loss.max_keypoints``, the highest scores), with s() XFeat's sampler,
 
     local = mean_k || normalize(d_proj(k) + s(L)(k) - s(F_p)(k)) - s(D)(k) ||^2
 
-where d_proj is the source's own descriptor carried to k. The cell loss trains the 1/8 map, while the database
-samples its change at keypoints and adds it to d_proj, a quantity the cell loss never sees. Every batch with
-projected keypoints also logs ``local_projected``, the same keypoint distance for d_proj itself (RenderNet_L
-unchanged): the revision helps where ``local`` at keypoints falls below it.
+where d_proj is the source's own descriptor carried to k (``loss.keypoint_form``: ``keypoint_correction``, the
+default, takes L only where F_p exists, as build_virtual_db's form of that name). The cell loss trains the 1/8
+map, while the database samples its change at keypoints and adds it to d_proj, a quantity the cell loss never
+sees. ``loss.keypoint_loss: contrastive`` replaces the distance by a symmetric InfoNCE over the target's
+keypoints (:func:`keypoint_contrastive`, ``loss.temperature``): each revised descriptor must be nearer its own
+teacher descriptor than the other keypoints' ones, the decision nearest-neighbour matching makes; it then also
+logs ``local_distance`` and ``local_projected_contrastive``. Every batch with projected keypoints also logs
+``local_projected``, the same keypoint distance for d_proj itself (RenderNet_L unchanged): the revision helps
+where ``local`` at keypoints falls below it. ``confs/train_cpu.yaml`` (the pipelines' conf) trains the
+contrastive keypoint loss; ``default_conf`` and ``confs/train_paper.yaml`` keep the paper's cell loss.
 
 Stages. ``pretrain`` (when ``data.scannet_dir`` is set): targets are the frames of ScanNet-layout sequences, the
 sources are drawn *uniformly* among the target's neighbours (the paper's sampling): frames of the same scene
@@ -134,8 +140,8 @@ from .extract_features import read_image
 from .extract_global import names_tag
 from .geometry import scale_camera
 from .render import SourceView, render_batch, select_sources
-from .rendernet import (RenderNet, load_checkpoint, network_inputs, save_checkpoint, whitening_head,
-                        xfeat_descriptor_head)
+from .rendernet import (RenderNet, keypoint_descriptors, load_checkpoint, network_inputs, save_checkpoint,
+                        whitening_head, xfeat_descriptor_head)
 from .teachers import get_model
 from .teachers.global_descriptors import GlobalModel
 from .teachers.xfeat import sample_dense_descriptors
@@ -175,8 +181,11 @@ default_conf = {
     "freeze_heads": True,           # ... and freeze them (the paper)
     "loss": {"global_weight": 1.0, "local_weight": 1.0, "mask_dilation": 1, "normalize_local": True,
              "local_at": "cells",     # "cells": || L - D || on the map; "keypoints": at the projected keypoints,
-                                      #   in build_virtual_db's keypoint_residual form (see the module docstring)
+                                      #   in build_virtual_db's keypoint form (see the module docstring)
              "max_keypoints": 1024,   # projected keypoints per target for "keypoints" (the highest scores)
+             "keypoint_form": "keypoint_correction",  # for "keypoints": build_virtual_db's local_descriptors
+             "keypoint_loss": "distance",  # for "keypoints": "distance" (|| d - t ||^2) or "contrastive"
+             "temperature": 0.05,     # of the contrastive loss's softmax over the target's keypoints
              "image_weight": 1.0, "feature_weight": 0.1},  # the last two: RenderImageNet only
     "train": {
         "epochs": 2,
@@ -442,6 +451,24 @@ def keypoint_distance(descriptors: torch.Tensor, target: torch.Tensor, valid: to
     return ((descriptors - target) ** 2).sum(1)[valid].sum() / valid.sum().clamp(min=1)
 
 
+def keypoint_contrastive(descriptors: torch.Tensor, target: torch.Tensor, valid: torch.Tensor,
+                         temperature: float) -> torch.Tensor:
+    """Symmetric InfoNCE between the revised descriptors and the teacher's at the same keypoints, (B, n, K) unit.
+
+    Each keypoint's descriptor must pick its own teacher descriptor among the target's other valid keypoints,
+    and the other way round: the nearest-neighbour decision matching makes, which an L2 distance to the
+    teacher does not see (a descriptor pulled toward the mean of its neighbours gets closer and less distinct).
+    Mean over the valid keypoints of both directions' cross-entropies.
+    """
+    logits = torch.einsum("bnk,bnj->bkj", descriptors, target) / float(temperature)  # (B, K, K)
+    pair = valid[:, :, None] & valid[:, None, :]
+    logits = logits.masked_fill(~pair, float("-inf"))
+    labels = torch.arange(logits.shape[-1], device=logits.device).expand(logits.shape[:2])
+    rows = F.cross_entropy(logits[valid], labels[valid], reduction="sum")
+    cols = F.cross_entropy(logits.transpose(1, 2)[valid], labels[valid], reduction="sum")
+    return (rows + cols) / (2 * valid.sum().clamp(min=1))
+
+
 def distillation_loss(pred: dict, batch: dict, conf: dict) -> dict:
     """Global, local and total distillation losses (scalars) of RenderNet's outputs on a batch.
 
@@ -457,6 +484,8 @@ def distillation_loss(pred: dict, batch: dict, conf: dict) -> dict:
         M = F.max_pool2d(M, 2 * r + 1, stride=1, padding=r)
     if conf["local_at"] not in ("cells", "keypoints"):
         raise ValueError(f"loss.local_at must be 'cells' or 'keypoints', not {conf['local_at']!r}")
+    if conf["keypoint_loss"] not in ("distance", "contrastive"):
+        raise ValueError(f"loss.keypoint_loss must be 'distance' or 'contrastive', not {conf['keypoint_loss']!r}")
     out = {}
     has_keypoints = "kp" in batch and bool(batch["kp_valid"].any())
     if has_keypoints:
@@ -468,9 +497,16 @@ def distillation_loss(pred: dict, batch: dict, conf: dict) -> dict:
         loc = _masked_cell_l2(pred["dense_descriptors"].float(), batch["target_dense"].float(), M,
                               conf["normalize_local"])
     elif has_keypoints:
-        change = (sample_dense_descriptors(pred["dense_descriptors"].float(), kp, size)
-                  - sample_dense_descriptors(batch["features"].float(), kp, size))
-        loc = keypoint_distance(F.normalize(projected + change, dim=1), target, valid)
+        revised = keypoint_descriptors(pred["dense_descriptors"].float(), batch["features"].float(),
+                                       batch["feature_mask"].float(), projected, kp, size, conf["keypoint_form"])
+        if conf["keypoint_loss"] == "distance":
+            loc = keypoint_distance(revised, target, valid)
+        else:
+            loc = keypoint_contrastive(revised, target, valid, conf["temperature"])
+            with torch.no_grad():  # the reference in the loss's own terms, and the distance it trades
+                out["local_projected_contrastive"] = keypoint_contrastive(projected, target, valid,
+                                                                          conf["temperature"])
+                out["local_distance"] = keypoint_distance(revised, target, valid)
     else:
         loc = pred["dense_descriptors"].float().sum() * 0.0  # no projected keypoint in the batch: no local term
     total = conf["global_weight"] * g + conf["local_weight"] * loc

@@ -67,8 +67,12 @@ def test_fixed_batch_losses_decrease(dataset, tmp_path):
     assert g1 < g0 and l1 < l0, history
 
 
-def test_keypoint_local_loss_falls_against_a_fixed_projected_reference(dataset, tmp_path):
-    conf = T.load_conf({**_conf(dataset), "loss": {"local_at": "keypoints", "max_keypoints": 64}})
+@pytest.mark.parametrize("keypoint_loss,keypoint_form", [("distance", "keypoint_residual"),
+                                                         ("contrastive", "keypoint_correction")])
+def test_keypoint_local_loss_falls_against_a_fixed_projected_reference(dataset, tmp_path, keypoint_loss,
+                                                                       keypoint_form):
+    conf = T.load_conf({**_conf(dataset), "loss": {"local_at": "keypoints", "max_keypoints": 64,
+                                                   "keypoint_loss": keypoint_loss, "keypoint_form": keypoint_form}})
     teacher = T.get_model("xfeat")({**conf["teachers"]["local"], "dense": True}).eval()
     views, groups, orders, train_m, *_ = T._scannet_frames(conf)
     frames = T.FrameSet(views, groups, orders, (160, 120), teacher, "cpu")
@@ -89,6 +93,24 @@ def test_keypoint_local_loss_falls_against_a_fixed_projected_reference(dataset, 
     history = _train_steps(model, batch, conf["loss"])
     assert history[-1]["local"] < history[0]["local"], history
     assert history[-1]["local_projected"] == pytest.approx(history[0]["local_projected"])  # a fixed reference
+    if keypoint_loss == "contrastive":
+        assert {"local_distance", "local_projected_contrastive"} <= set(history[0])
+    with pytest.raises(ValueError, match="keypoint_loss"):
+        T.distillation_loss(model(batch), batch, {**conf["loss"], "keypoint_loss": "triplet"})
+
+
+def test_keypoint_contrastive_ranks_the_own_teacher_descriptor_and_ignores_padding():
+    g = torch.Generator().manual_seed(0)
+    target = torch.nn.functional.normalize(torch.randn(2, 16, 10, generator=g), dim=1)
+    valid = torch.ones(2, 10, dtype=torch.bool)
+    valid[1, 7:] = False
+    noisy = torch.nn.functional.normalize(target + 0.3 * torch.randn(2, 16, 10, generator=g), dim=1)
+    own = T.keypoint_contrastive(noisy, target, valid, 0.05)
+    swapped = T.keypoint_contrastive(noisy.roll(1, dims=2), target, valid, 0.05)  # each picks a neighbour's
+    assert own < swapped
+    padded = noisy.clone()
+    padded[1, :, 7:] = torch.randn(16, 3, generator=g)  # padding keypoints change nothing
+    assert T.keypoint_contrastive(padded, target, valid, 0.05) == pytest.approx(float(own))
 
 
 def test_checkpoint_and_exact_resume(dataset, tmp_path):

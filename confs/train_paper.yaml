@@ -19,7 +19,7 @@ data:
 teachers:
   local: {name: xfeat, max_keypoints: 4096, detection_threshold: 0.05}
   global: {name: gem, model_path: null, fit_max_frames: 20000}
-loss: {global_weight: 1.0, local_weight: 1.0, mask_dilation: 1, normalize_local: true}
+loss: {global_weight: 1.0, local_weight: 1.0, mask_dilation: 1, normalize_local: true, local_at: cells}  # the paper's
 train:
   epochs: 30
   pairs_per_epoch: 80000

@@ -60,9 +60,12 @@ if __name__ == "__main__":
     which = parser.add_mutually_exclusive_group()
     which.add_argument("--ablation", action="store_true", help="every row of the paper's Table II")
     which.add_argument("--baseline_only", action="store_true", help="the Baseline row only")
+    which.add_argument("--rows", nargs="+", choices=list(rendernet.ROWS),
+                       help="these rows only (e.g. to redo the rows a new network changes; eval.json keeps the others)")
     inloc.add_arguments(parser, outputs_required=False)  # default outputs/{preset}-{seed}
     parser.set_defaults(num_retrieved=None)  # default: the preset's SETTINGS
     args = parser.parse_args()
-    rows = tuple(rendernet.ROWS) if args.ablation else ("Baseline",) if args.baseline_only else rendernet.DEMO_ROWS
+    rows = tuple(args.rows) if args.rows else tuple(rendernet.ROWS) if args.ablation else \
+        ("Baseline",) if args.baseline_only else rendernet.DEMO_ROWS
     run(args.preset, args.seed, args.outputs, args.data, rows, local=args.local, global_=args.global_,
         matcher=args.matcher, num_retrieved=args.num_retrieved, resize_max=args.resize_max, backend=args.backend)

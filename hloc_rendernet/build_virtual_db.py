@@ -665,6 +665,8 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     skipped_done = total - len(todo)
     report = {"mode": mode, "total": total, "skipped_done": skipped_done}
     if conf["validate"] and todo:
+        if skipped_done:  # filter_valid's counts below are of these views only
+            logger.info("Validating the %d views not built yet.", len(todo))
         todo, vreport = vv.filter_valid(todo, dataset, vv.resolve_conf(virtual_conf))
         report["validity"] = {k: v for k, v in vreport.items() if k != "views"}
     report["valid"] = len(todo)
@@ -722,8 +724,8 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     report.update({"written": written, "skipped_few_keypoints": few,
                    "seconds_per_view": dt / written if written else None})
     logger.info("Virtual database (%s): wrote %d views (%.2f s each), skipped %d already built and %d with too few "
-                "keypoints; %d of %d views were valid. Geometry in %s.", mode, written,
-                dt / max(written, 1), skipped_done, len(few), report["valid"], total, geometry)
+                "keypoints; %d of the %d views not built before were valid. Geometry in %s.", mode, written,
+                dt / max(written, 1), skipped_done, len(few), report["valid"], total - skipped_done, geometry)
     report_path = outputs / REPORT_FILE
     if written or not report_path.exists():  # a run that only found done views keeps the report of the build
         report_path.write_text(json.dumps(report, indent=1, default=float))

@@ -20,8 +20,9 @@ teachers:
   local: {name: xfeat, max_keypoints: 1024, detection_threshold: 0.05}
   global: {name: gem, model_path: null, fit_max_frames: 2000}
 # Local loss at the projected keypoints, in build_virtual_db's keypoint_correction form, contrastive (InfoNCE over
-# the target's keypoints): on the benchmark it keeps the correct matches of the projected descriptors, where the
-# paper's cell loss (local_at: cells, as in train_paper.yaml) loses 7% of them (README, "Does the revision help").
+# the target's keypoints). Against the paper's cell loss (local_at: cells, as in train_paper.yaml) it is level in
+# correct matches (fine-tuning costs both 6-7% of the projected descriptors') with a higher precision, and level in
+# localization: the numbers do not settle the choice (README, "Does the revision help?").
 loss: {global_weight: 1.0, local_weight: 1.0, mask_dilation: 1, normalize_local: true,
        local_at: keypoints, keypoint_form: keypoint_correction, keypoint_loss: contrastive, temperature: 0.05}
 train:

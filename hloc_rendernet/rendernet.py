@@ -418,7 +418,8 @@ KEYPOINT_FORMS = ("keypoint_residual", "keypoint_correction")
 
 def keypoint_descriptors(dense: torch.Tensor, features: torch.Tensor, feature_mask: torch.Tensor,
                          projected: torch.Tensor, keypoints: torch.Tensor, image_size,
-                         form: str = "keypoint_residual", sampler: Callable = sample_dense_descriptors) -> torch.Tensor:
+                         form: str = "keypoint_correction", sampler: Callable = sample_dense_descriptors
+                         ) -> torch.Tensor:
     """RenderNet_L's revision of the sources' own descriptors at the projected keypoints, (B, n, K) unit.
 
     ``normalize(projected + s(L') - s(F_p))``, s the teacher's sampler: dense L (B, n, h, w), features F_p

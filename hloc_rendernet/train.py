@@ -457,7 +457,7 @@ def keypoint_contrastive(descriptors: torch.Tensor, target: torch.Tensor, valid:
 
     Each keypoint's descriptor must pick its own teacher descriptor among the target's other valid keypoints,
     and the other way round: the nearest-neighbour decision matching makes, which an L2 distance to the
-    teacher does not see (a descriptor pulled toward the mean of its neighbours gets closer and less distinct).
+    teacher does not see (a descriptor pulled toward the mean of its neighbours can get closer and less distinct).
     Mean over the valid keypoints of both directions' cross-entropies.
     """
     logits = torch.einsum("bnk,bnj->bkj", descriptors, target) / float(temperature)  # (B, K, K)

@@ -472,16 +472,12 @@ def keypoint_contrastive(descriptors: torch.Tensor, target: torch.Tensor, valid:
 def distillation_loss(pred: dict, batch: dict, conf: dict) -> dict:
     """Global, local and total distillation losses (scalars) of RenderNet's outputs on a batch.
 
-    global: mean over the batch of || G - g ||^2 (both L2-normalised); local: || L - D ||^2 summed over channels,
-    averaged over the cells of the mask M (feature_mask dilated by ``mask_dilation`` cells), L and D L2-normalised
-    per cell first with ``normalize_local``. conf: the ``loss`` section.
+    global: mean over the batch of || G - g ||^2 (both L2-normalised); local (``local_at: cells``): || L - D ||^2
+    summed over channels, averaged over the cells of :func:`_local_mask`, L and D L2-normalised per cell first
+    with ``normalize_local``; with ``local_at: keypoints`` see the module docstring. conf: the ``loss`` section.
     """
     conf = {**default_conf["loss"], **(conf or {})}
     g = ((pred["global_descriptor"].float() - batch["target_global"].float()) ** 2).sum(-1).mean()
-    M = batch["feature_mask"].float()
-    r = int(conf["mask_dilation"])
-    if r > 0:
-        M = F.max_pool2d(M, 2 * r + 1, stride=1, padding=r)
     if conf["local_at"] not in ("cells", "keypoints"):
         raise ValueError(f"loss.local_at must be 'cells' or 'keypoints', not {conf['local_at']!r}")
     if conf["keypoint_loss"] not in ("distance", "contrastive"):
@@ -494,8 +490,8 @@ def distillation_loss(pred: dict, batch: dict, conf: dict) -> dict:
         projected = F.normalize(batch["kp_descriptors"].float(), dim=1)
         out["local_projected"] = keypoint_distance(projected, target, valid)
     if conf["local_at"] == "cells":
-        loc = _masked_cell_l2(pred["dense_descriptors"].float(), batch["target_dense"].float(), M,
-                              conf["normalize_local"])
+        loc = _masked_cell_l2(pred["dense_descriptors"].float(), batch["target_dense"].float(),
+                              _local_mask(batch, conf), conf["normalize_local"])
     elif has_keypoints:
         revised = keypoint_descriptors(pred["dense_descriptors"].float(), batch["features"].float(),
                                        batch["feature_mask"].float(), projected, kp, size, conf["keypoint_form"])
@@ -511,6 +507,13 @@ def distillation_loss(pred: dict, batch: dict, conf: dict) -> dict:
         loc = pred["dense_descriptors"].float().sum() * 0.0  # no projected keypoint in the batch: no local term
     total = conf["global_weight"] * g + conf["local_weight"] * loc
     return {"total": total, "global": g, "local": loc, **out}
+
+
+def _local_mask(batch: dict, conf: dict) -> torch.Tensor:
+    """The cells of the local terms (B, 1, h, w): the render's feature_mask dilated by ``mask_dilation`` cells."""
+    M = batch["feature_mask"].float()
+    r = int(conf["mask_dilation"])
+    return F.max_pool2d(M, 2 * r + 1, stride=1, padding=r) if r > 0 else M
 
 
 def _masked_cell_l2(p: torch.Tensor, t: torch.Tensor, M: torch.Tensor, normalize: bool) -> torch.Tensor:
@@ -547,10 +550,7 @@ def render_image_loss(pred: dict, batch: dict, conf: dict, teacher=None) -> dict
     if fw > 0:
         if teacher is None or not hasattr(teacher, "dense_forward"):
             raise ValueError("render_image_loss: feature_weight > 0 needs the local teacher (with dense_forward)")
-        M = batch["feature_mask"].float()
-        r = int(conf["mask_dilation"])
-        if r > 0:
-            M = F.max_pool2d(M, 2 * r + 1, stride=1, padding=r)
+        M = _local_mask(batch, conf)
         t = batch["target_dense"].float()
         dense = teacher.dense_forward(S)[0].float()
         if dense.shape != t.shape:

@@ -46,20 +46,27 @@ def _train_steps(model, batch, loss_conf, steps=6) -> list[dict]:
     return history
 
 
-def test_fixed_batch_losses_decrease(dataset, tmp_path):
-    conf = T.load_conf(_conf(dataset))
+def _fixed_batch(conf: dict, tmp_path, **batch_kwargs):
+    """(batch of 2 pretraining targets with 3 sources each, a seeded RenderNet with the teachers' heads,
+    the targets, their source candidates)."""
     teacher = T.get_model("xfeat")({**conf["teachers"]["local"], "dense": True}).eval()
     views, groups, orders, train_m, *_ = T._scannet_frames(conf)
     frames = T.FrameSet(views, groups, orders, (160, 120), teacher, "cpu")
     targets = [int(i) for i in np.flatnonzero(train_m)[:2]]
     cands = [T.neighbour_candidates(frames, t, train_m, 10, 1.5, 0.5, 8) for t in targets]
-    assert all(len(c) and t not in c for t, c in zip(targets, cands))
     gm = T._global_model(conf, "pretrain", tmp_path, frames, np.flatnonzero(train_m), 0)
+    batch = T.make_batch(frames, targets, [list(c[:3]) for c in cands], {}, **batch_kwargs)
     torch.manual_seed(0)
     model = T.build_model(conf, teacher, gm, 64)
     T.init_heads(conf, model, teacher, gm)
+    return batch, model, targets, cands
+
+
+def test_fixed_batch_losses_decrease(dataset, tmp_path):
+    conf = T.load_conf(_conf(dataset))
+    batch, model, targets, cands = _fixed_batch(conf, tmp_path)
+    assert all(len(c) and t not in c for t, c in zip(targets, cands))
     assert {"head", "fc"} <= set(model.frozen_modules())
-    batch = T.make_batch(frames, targets, [list(c[:3]) for c in cands], {})
     assert batch["image"].shape[-2:] == (96, 160)  # XFeat's network size of 160 x 120
     assert batch["features"].shape == batch["target_dense"].shape == (2, 64, 12, 20)
     history = _train_steps(model, batch, conf["loss"])
@@ -73,19 +80,10 @@ def test_keypoint_local_loss_falls_against_a_fixed_projected_reference(dataset, 
                                                                        keypoint_form):
     conf = T.load_conf({**_conf(dataset), "loss": {"local_at": "keypoints", "max_keypoints": 64,
                                                    "keypoint_loss": keypoint_loss, "keypoint_form": keypoint_form}})
-    teacher = T.get_model("xfeat")({**conf["teachers"]["local"], "dense": True}).eval()
-    views, groups, orders, train_m, *_ = T._scannet_frames(conf)
-    frames = T.FrameSet(views, groups, orders, (160, 120), teacher, "cpu")
-    targets = [int(i) for i in np.flatnonzero(train_m)[:2]]
-    cands = [T.neighbour_candidates(frames, t, train_m, 10, 1.5, 0.5, 8) for t in targets]
-    gm = T._global_model(conf, "pretrain", tmp_path, frames, np.flatnonzero(train_m), 0)
-    batch = T.make_batch(frames, targets, [list(c[:3]) for c in cands], {}, max_keypoints=64)
+    batch, model, *_ = _fixed_batch(conf, tmp_path, max_keypoints=64)
     K = batch["kp"].shape[1]
     assert 0 < K <= 64 and batch["kp_descriptors"].shape == (2, 64, K) and batch["kp_valid"].shape == (2, K)
     assert batch["kp_valid"].any(1).all()
-    torch.manual_seed(0)
-    model = T.build_model(conf, teacher, gm, 64)
-    T.init_heads(conf, model, teacher, gm)
     with pytest.raises(ValueError, match="local_at"):
         T.distillation_loss(model(batch), batch, {**conf["loss"], "local_at": "pixels"})
     cells = T.distillation_loss(model(batch), batch, {**conf["loss"], "local_at": "cells"})

@@ -38,9 +38,9 @@ import torch
 
 from . import build_virtual_db, logger, pairs_from_retrieval
 from .extract_features import read_image
-from .geometry import pose_matrix, project, qvec_to_rotmat
+from .geometry import pose_matrix, qvec_to_rotmat, reprojection_inliers
 from .io import list_h5_names, open_h5, parse_retrieval, read_matches, require_file
-from .localize import VIRTUAL_PREFIX, Database3D
+from .localize import VIRTUAL_PREFIX, Database3D, ransac_max_error
 from .render import render
 from .teachers.global_descriptors import fit_pca_whitening
 
@@ -141,10 +141,9 @@ def _inlier_mask(log: dict | None, view: str, kp_q: np.ndarray, kp_db: np.ndarra
     T = pose_matrix(qvec_to_rotmat(pose["qvec"]), np.asarray(pose["tvec"], np.float64))
     xyz, valid = db3d.points(view, kp_db.astype(np.float64), m[:, 1])
     camera = log["camera"]
-    uv, depth = project(np.where(valid[:, None], xyz, 0), camera, T)
-    thr = conf["ransac_max_error_at_4032"] * camera["width"] / 4032.0
-    err = np.linalg.norm(uv - kp_q[m[:, 0]], axis=1)
-    return valid & (depth > 0) & (err < thr), n_log
+    inliers = reprojection_inliers(T, kp_q[m[:, 0]], np.where(valid[:, None], xyz, 0), camera,
+                                   ransac_max_error(camera, conf))
+    return valid & inliers, n_log
 
 
 def _fit(image: np.ndarray, w: int, h: int) -> tuple[np.ndarray, float, tuple[int, int]]:

@@ -98,6 +98,14 @@ def project(points_world: np.ndarray, camera: dict, cam_from_world: np.ndarray):
     return uv, depth
 
 
+def reprojection_inliers(cam_from_world: np.ndarray, points2d: np.ndarray, points3d: np.ndarray, camera: dict,
+                         max_error: float) -> np.ndarray:
+    """(N,) bool: world points (N, 3) in front of the camera that project less than max_error px from points2d (N, 2)."""
+    uv, depth = project(points3d, camera, cam_from_world)
+    with np.errstate(invalid="ignore"):
+        return (depth > 0) & (np.linalg.norm(uv - points2d, axis=1) < max_error)
+
+
 def pixel_rays(camera: dict, uv: np.ndarray) -> np.ndarray:
     """Unit ray directions in the camera frame (N, 3) through 2D points (N, 2), hloc convention."""
     K_inv = np.linalg.inv(camera_matrix(camera))

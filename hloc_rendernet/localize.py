@@ -113,6 +113,11 @@ def _pose_dict(T: np.ndarray) -> dict:
     return {"qvec": rotmat_to_qvec(T[:3, :3]).tolist(), "tvec": T[:3, 3].tolist()}
 
 
+def ransac_max_error(camera: dict, conf: dict) -> float:
+    """The PnP RANSAC's inlier threshold (px) for a query camera: ``ransac_max_error_at_4032`` scaled to its width."""
+    return conf["ransac_max_error_at_4032"] * camera["width"] / 4032.0
+
+
 def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: dict, conf: dict):
     """PnP with pycolmap on hloc-convention 2D points (N, 2) and world points (N, 3).
 
@@ -121,7 +126,7 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: dict, conf
     if len(points2d) < conf["min_correspondences"]:
         return None
     options = pycolmap.AbsolutePoseEstimationOptions()
-    options.ransac.max_error = conf["ransac_max_error_at_4032"] * camera["width"] / 4032.0
+    options.ransac.max_error = ransac_max_error(camera, conf)
     options.ransac.random_seed = conf["ransac_seed"]
     cam = pycolmap.Camera(model=camera["model"], width=camera["width"], height=camera["height"],
                           params=camera["params"])

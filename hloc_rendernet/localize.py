@@ -212,8 +212,9 @@ def localize_query(query: str, camera: dict, retrieved: list[str], world_xyz, fe
             qfeats.setdefault("image_size", np.array([camera["width"], camera["height"]]))
             qfeats.setdefault("scores", np.ones(len(kpq), np.float32))
             t_pr = time.perf_counter()
+            pooled = {"points2d": p2d, "points3d": p3d, "max_error": ransac_max_error(camera, conf)}
             T_ref, n_ref, rounds = refiner.refine(qfeats, camera, T, log["num_inliers"], floor_of(best["name"]),
-                                                  estimate_pose, conf)
+                                                  estimate_pose, conf, pooled)
             log["refinement"] = rounds
             log["refinement_time_s"] = time.perf_counter() - t_pr
             log.update(num_inliers=n_ref, cam_from_world=T_ref, **_pose_dict(T_ref))

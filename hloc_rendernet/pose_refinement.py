@@ -14,14 +14,16 @@ For a query localized at a coarse cam_from_world T0:
    :mod:`match_features` conf name);
 4. PnP with the query's camera on the query keypoints and the virtual keypoints' 3D points.
 
-Acceptance rule (``accept``): ``inlier_ratio`` (default) keeps the refined pose when its PnP has at least
-``min_inlier_ratio`` (0.5) times the inliers of the pose it refines, else the previous pose stays;
-``more_inliers`` asks for strictly more; ``always`` keeps any successful refined pose. Why a ratio: the coarse
-PnP pools the matches of up to k retrieved views, the refined one has a single rendered view, so it rarely has
-more inliers even when it is the better pose. On the demo preset (20 queries; the development set, not the
-benchmark), the refined pose had 0.2 - 0.45 times the coarse inliers where the coarse pose was already within a
-few cm (the refined one was then 1 - 3 cm worse: keep the coarse), and 0.8 - 1.0 times where it moved a pose off
-by 0.8 - 1.9 m to within 0.07 - 0.17 m.
+Acceptance rule (``accept``): ``shared_inliers`` (default) scores the pose being refined and the refined one on
+the same correspondences, the coarse PnP's pooled ones plus the rendered view's matches, by how many reproject
+within the PnP's RANSAC threshold, and keeps the refined pose when it has strictly more. Both poses are judged on
+the same evidence, so the rule does not depend on how many retrieved views the coarse PnP pooled, and it has no
+constant to tune. ``inlier_ratio`` (the earlier default) keeps the refined pose when its own PnP has at least
+``min_inlier_ratio`` (0.5) times the inliers of the pose it refines: it compares one rendered view's inliers with
+those of up to k pooled views, so its constant depends on k. ``more_inliers`` asks for strictly more inliers than
+the previous PnP (almost never: 1 of 20 demo queries); ``always`` keeps any successful refined pose.
+On three demo seeds (60 queries; the development set, not the benchmark) ``shared_inliers`` and ``inlier_ratio``
+gave the same table; ``always`` lost 10 points at some threshold on every seed.
 ``rounds`` repeats 1-4 from the pose kept (the paper: one round). Each round's log records the sources, the
 matches, the inliers, the refined pose and whether it was kept.
 """
@@ -37,15 +39,15 @@ import torch
 
 from .build_virtual_db import SourceProvider, network_inputs, rendernet_local_descriptors
 from .build_virtual_db import default_conf as build_conf
-from .geometry import scale_camera
+from .geometry import reprojection_inliers, scale_camera
 from .render import render
 from .rendernet import load_model
 from .teachers import get_model
 
 default_conf = {
     "rounds": 1,
-    "accept": "inlier_ratio",   # 'inlier_ratio' | 'more_inliers' | 'always' (see the module docstring)
-    "min_inlier_ratio": 0.5,
+    "accept": "shared_inliers",  # 'shared_inliers' | 'inlier_ratio' | 'more_inliers' | 'always' (module docstring)
+    "min_inlier_ratio": 0.5,     # of 'inlier_ratio'
     "describe": "rendernet",    # 'rendernet' (RenderNet_L) | 'projected' (the sources' descriptors)
     "render_max_size": None,    # long side (px) of the virtual view at the coarse pose; None: the sources' (a
                                 # larger view only magnifies them, and RenderNet_L's cost grows with its area)
@@ -61,7 +63,7 @@ default_conf = {
     "render": {},               # render conf over the checkpoint's
     "device": None,
 }
-ACCEPT_RULES = ("inlier_ratio", "more_inliers", "always")
+ACCEPT_RULES = ("inlier_ratio", "shared_inliers", "more_inliers", "always")
 
 
 def floor_of(name: str) -> Optional[str]:
@@ -145,13 +147,19 @@ class PoseRefiner:
         return self.matcher(data)["matches0"][0].cpu().numpy()
 
     def refine(self, query: dict, camera: dict, cam_from_world: np.ndarray, num_inliers: int, floor: Optional[str],
-               estimate_pose, pnp_conf: dict) -> tuple[np.ndarray, int, list[dict]]:
+               estimate_pose, pnp_conf: dict, pooled: Optional[dict] = None) -> tuple[np.ndarray, int, list[dict]]:
         """Rounds of refinement from (cam_from_world, num_inliers).
 
         query: the query's ``keypoints`` (N, 2) in the camera's pixels, ``descriptors`` (n, N), ``scores`` (N,),
-        ``image_size`` (W, H); camera: the query's camera; estimate_pose: :func:`localize.estimate_pose`.
+        ``image_size`` (W, H); camera: the query's camera; estimate_pose: :func:`localize.estimate_pose`;
+        pooled: the coarse PnP's correspondences ``points2d`` (P, 2), ``points3d`` (P, 3) and its ``max_error``
+        (px), which ``accept: shared_inliers`` scores both poses on.
         Returns (the pose kept, its inliers, one log dict per round).
         """
+        rule = self.conf["accept"]
+        if rule == "shared_inliers" and pooled is None:
+            raise ValueError("pose refinement: accept 'shared_inliers' needs the coarse PnP's correspondences "
+                             "(pooled=...)")
         T, inl, logs = np.asarray(cam_from_world, np.float64), int(num_inliers), []
         size = self.conf["render_max_size"] or self.source_size(floor)
         s = size / max(camera["width"], camera["height"])
@@ -180,9 +188,16 @@ class PoseRefiner:
                 break
             T_new, inliers = ret
             n_new = int(inliers.sum())
-            rule = self.conf["accept"]
-            keep = rule == "always" or (n_new > inl if rule == "more_inliers"
-                                        else n_new >= self.conf["min_inlier_ratio"] * inl)
+            if rule == "shared_inliers":
+                p2d = np.concatenate([pooled["points2d"], np.asarray(query["keypoints"], np.float64)[idx_q]])
+                p3d = np.concatenate([pooled["points3d"], virtual["points3d"][m[idx_q]]])
+                shared_prev, shared_new = (int(reprojection_inliers(P, p2d, p3d, camera, pooled["max_error"]).sum())
+                                           for P in (T, T_new))
+                log.update(shared_inliers=shared_new, previous_shared_inliers=shared_prev)
+                keep = shared_new > shared_prev
+            else:
+                keep = rule == "always" or (n_new > inl if rule == "more_inliers"
+                                            else n_new >= self.conf["min_inlier_ratio"] * inl)
             log.update(num_inliers=n_new, previous_inliers=inl, kept=bool(keep),
                        cam_from_world=T_new.tolist(), time_s=time.perf_counter() - start)
             if not keep:

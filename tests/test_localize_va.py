@@ -12,7 +12,7 @@ from hloc_rendernet import build_virtual_db as B
 from hloc_rendernet import io, localize, match_features, pairs_from_retrieval
 from hloc_rendernet.build_virtual_db import RenderImageNet
 from hloc_rendernet.datasets import synthetic as S
-from hloc_rendernet.geometry import pose_error
+from hloc_rendernet.geometry import pixel_rays, pose_error
 from hloc_rendernet.pose_refinement import PoseRefiner
 from hloc_rendernet.rendernet import RenderNet, save_checkpoint
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
@@ -94,21 +94,53 @@ def test_whitened_retrieval_ranks_real_and_virtual_views_together(env, va, tmp_p
 
 
 def test_pose_refinement_brings_a_perturbed_pose_back(env, va):
-    """30 cm and 3 degrees off; one round of PR (untrained residual RenderNet_L, whose descriptors are the
-    projected ones) comes back within 5 cm and 1 degree."""
+    """30 cm and 3 degrees off; one round of PR (untrained RenderNet_L, whose descriptors are the projected ones;
+    the default rule, with no pooled correspondences: the rendered view's matches judge) comes back within 5 cm
+    and 1 degree."""
     refiner = PoseRefiner(env["dataset"], va["feats"], env["ckpt"], {"rounds": 1})
     query = io.read_features(va["feats"], va["cutout"])
     start = _perturbed(va["T"], 0.30, 3.0)
     assert pose_error(start, va["T"])[0] == pytest.approx(0.30)
+    no_pooled = {"points2d": np.zeros((0, 2)), "points3d": np.zeros((0, 3)), "max_error": 4.0}
     T, inliers, logs = refiner.refine(query, va["camera"], start, 0, "DUC1", localize.estimate_pose,
-                                      localize.confs["inloc"])
+                                      localize.confs["inloc"], no_pooled)
     dt, dr = pose_error(T, va["T"])
     assert dt < 0.05 and dr < 1.0, (dt, dr, logs)
     assert logs[0]["kept"] and logs[0]["num_inliers"] == inliers > 20
-    # the rule: a refined pose with far fewer inliers than the coarse one (under min_inlier_ratio) is not kept
+    # the inlier_ratio rule: a refined pose with far fewer inliers than the coarse one (under min_inlier_ratio)
+    # is not kept
+    refiner.conf = {**refiner.conf, "accept": "inlier_ratio"}
     T2, inl2, logs2 = refiner.refine(query, va["camera"], start, 10**6, "DUC1", localize.estimate_pose,
                                      localize.confs["inloc"])
     assert not logs2[0]["kept"] and np.array_equal(T2, start) and inl2 == 10**6
+
+
+def _pooled_at(T: np.ndarray, camera: dict, n: int, seed: int = 0) -> dict:
+    """n exact 2D-3D correspondences of a camera at T (points 2 - 6 m in front of it), as localize pools them."""
+    rng = np.random.default_rng(seed)
+    uv = rng.uniform([0, 0], [camera["width"] - 1, camera["height"] - 1], (n, 2))
+    points_cam = pixel_rays(camera, uv) * rng.uniform(2, 6, (n, 1))
+    points_world = (points_cam - T[:3, 3]) @ T[:3, :3]
+    return {"points2d": uv, "points3d": points_world,
+            "max_error": localize.ransac_max_error(camera, localize.confs["inloc"])}
+
+
+def test_shared_inliers_rule_keeps_the_pose_the_pooled_and_rendered_matches_support(env, va):
+    """accept 'shared_inliers' scores both poses on the same correspondences (the coarse PnP's plus the rendered
+    view's): pooled matches that agree with the truth keep the refined pose; many pooled matches that agree with
+    the perturbed pose (a wrong coarse pose that many retrieved views support) keep that one."""
+    refiner = PoseRefiner(env["dataset"], va["feats"], env["ckpt"], {"accept": "shared_inliers"})
+    query = io.read_features(va["feats"], va["cutout"])
+    start = _perturbed(va["T"], 0.30, 3.0)
+    args = (query, va["camera"], start, 10**6, "DUC1", localize.estimate_pose, localize.confs["inloc"])
+    T, _, logs = refiner.refine(*args, pooled=_pooled_at(va["T"], va["camera"], 200))
+    assert logs[0]["kept"] and logs[0]["shared_inliers"] > logs[0]["previous_shared_inliers"]
+    assert pose_error(T, va["T"])[0] < 0.05  # kept although the refined PnP has far fewer than 10**6 inliers
+    T2, _, logs2 = refiner.refine(*args, pooled=_pooled_at(start, va["camera"], 5000))
+    assert not logs2[0]["kept"] and np.array_equal(T2, start)
+    assert logs2[0]["previous_shared_inliers"] >= 5000 > logs2[0]["shared_inliers"]
+    with pytest.raises(ValueError, match="shared_inliers.*correspondences"):
+        refiner.refine(*args)
 
 
 def test_query_without_matches_in_either_stage_is_logged_as_failed(env, va, tmp_path):

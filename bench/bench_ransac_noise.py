@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hloc_rendernet import evaluate, localize, logger
+from hloc_rendernet import evaluate, localize, logger, pose_refinement
 from hloc_rendernet.build_virtual_db import GEOMETRY_FILE
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import read_poses
@@ -61,10 +61,16 @@ def check_virtual_database(outputs: Path, row: str):
 
 def localize_with_seed(dataset, files: dict, outputs: Path, row: str, checkpoints: dict, seed: int,
                        results: Path) -> Path:
-    """The row's localization with RANSAC seed ``seed`` into results (kept if it was written with that seed)."""
+    """The row's localization with RANSAC seed ``seed`` into results (kept if it was written with that seed and,
+    for a PR row, the refinement conf the row uses now)."""
     logs = Path(f"{results}_logs.json")
-    if results.exists() and logs.exists() and json.loads(logs.read_text())["conf"].get("ransac_seed") == seed:
-        return results
+    pr_row = (pipeline.ROWS[row] or {}).get("pr")
+    refinement = {**pose_refinement.default_conf, "matcher": files["matcher"]} if pr_row else None
+    if results.exists() and logs.exists():
+        written = json.loads(logs.read_text())
+        if written["conf"].get("ransac_seed") == seed and written.get("refinement") == refinement:
+            return results
+        logger.info("%s was written with other settings: localizing again.", results.name)
     loc_conf = {"ransac_seed": seed}
     if pipeline.ROWS[row] is None:
         return localize.main(dataset.root, files["pairs"], files["features"], files["matches"], results,

@@ -70,6 +70,14 @@ def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ab
     BN.main(ablation["out"], ablation["ds"], **kwargs)
     assert (noise_dir / "baseline-seed1.txt").stat().st_mtime_ns == stamp  # reused, not localized again
     assert json.loads((tmp_path / "noise.json").read_text())["seeds"] == [0, 1]
+    # a PR file written with another refinement conf (an earlier acceptance rule) is localized again
+    pr_logs = noise_dir / f"{pipeline.row_slug(BL.PR_ROW)}-seed1.txt_logs.json"
+    stale = json.loads(pr_logs.read_text())
+    stale["refinement"]["accept"] = "always"
+    pr_logs.write_text(json.dumps(stale))
+    BN.main(ablation["out"], ablation["ds"], **kwargs)
+    assert json.loads(pr_logs.read_text())["refinement"]["accept"] == "shared_inliers"
+    assert (noise_dir / "baseline-seed1.txt").stat().st_mtime_ns == stamp
 
 
 def test_ransac_noise_refuses_a_row_without_its_virtual_database(ablation):

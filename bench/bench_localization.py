@@ -51,7 +51,7 @@ from hloc_rendernet.io import list_h5_names, names_to_pair, open_h5, parse_retri
 from hloc_rendernet.pairs_from_retrieval import apply_whitening, read_descriptors, top_pairs
 from hloc_rendernet.teachers import get_model
 from hloc_rendernet.teachers.global_descriptors import fit_pca_whitening
-from pipelines.rendernet import row_dir, row_slug
+from pipelines.rendernet import row_dir, row_slug, trained_checkpoint
 
 CONFIGS = ("Baseline", "VA", "VA + PR")
 PR_ROW = "VA + PR (full RenderNet)"
@@ -414,7 +414,8 @@ def main(outputs: Path, dataset_dir: Path | None = None, num_queries: int = 10, 
     """
     outputs = Path(outputs)
     dataset_dir = Path(dataset_dir) if dataset_dir else outputs / "dataset"
-    checkpoint = Path(checkpoint) if checkpoint else outputs / "train-rendernet" / "finetune" / "checkpoint_best.pt"
+    # by default the checkpoint the pipeline's VA + PR row used (its best, else its last: trained_checkpoint)
+    checkpoint = Path(checkpoint) if checkpoint else trained_checkpoint(outputs, "finetune")
     if threads:
         torch.set_num_threads(threads)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -507,7 +508,7 @@ if __name__ == "__main__":
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=1, help="runs of each query (interleaved)")
     parser.add_argument("--checkpoint", type=Path,
-                        help="RenderNet checkpoint of PR (default OUTPUTS/train-rendernet/finetune/checkpoint_best.pt)")
+                        help="RenderNet checkpoint of PR (default: the fine-tuned one the pipeline trained in OUTPUTS)")
     parser.add_argument("--virtual_dir", type=Path, help="default OUTPUTS/virtual/rendernet-finetune")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     parser.add_argument("--device", help="cuda or cpu (default: cuda where available)")

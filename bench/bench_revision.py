@@ -213,7 +213,7 @@ def main(dataset_dir: Optional[Path], features: Path, checkpoints: Sequence[Path
         raise ValueError(f"sources must be 'all' or 'train', not {sources!r}")
     features = Path(features)
     require_file(features, "features file")
-    fref = B._reference(features, "features file", ("keypoints", "descriptors"))
+    fref = B.reference_group(features, "features file", ("keypoints", "descriptors"))
     gmodel, gm_path, real_global = None, None, None
     if global_features is not None:
         global_features = Path(global_features)
@@ -277,7 +277,7 @@ def main(dataset_dir: Optional[Path], features: Path, checkpoints: Sequence[Path
         if gmodel is not None else None
     matcher = get_model(match_features.confs["NN-mutual"]["model"]["name"])(
         match_features.confs["NN-mutual"]["model"]).eval()
-    store = lambda d: B._cast(d.astype(np.float32), fref["dtypes"], "descriptors").astype(np.float32)  # noqa: E731
+    store = lambda d: B.cast_like(d.astype(np.float32), fref["dtypes"], "descriptors").astype(np.float32)  # noqa: E731
     methods = [TEACHER] + [m for rc in range(len(render_confs)) for m in
                            ((PROJECTED, PROJECTED_MAP) if len(render_confs) == 1 else
                             (f"{PROJECTED} [render {rc}]", f"{PROJECTED_MAP} [render {rc}]"))] + \

@@ -270,7 +270,7 @@ def network_inputs(rendered: dict, camera: dict) -> dict:
     return {**rendernet_inputs([rendered]), "size": (int(camera["width"]), int(camera["height"]))}
 
 
-def _reference(path: Path, what: str, keys) -> dict:
+def reference_group(path: Path, what: str, keys) -> dict:
     """Dtypes, shapes and attrs of the first real (non-virtual) group of an hloc file that has ``keys``."""
     with open_h5(path, what=what) as fd:
         ref = None
@@ -458,7 +458,8 @@ class SourceProvider:
 # Describing one view
 
 
-def _cast(x: np.ndarray, ref_dtypes: dict, key: str) -> np.ndarray:
+def cast_like(x: np.ndarray, ref_dtypes: dict, key: str) -> np.ndarray:
+    """x in the dtype the real groups store ``key`` in (``reference_group(...)["dtypes"]``), as written to the file."""
     dtype = ref_dtypes.get(key)
     return np.ascontiguousarray(x.astype(dtype) if dtype is not None else x)
 
@@ -603,8 +604,8 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
         if path.exists():
             with open_h5(path, "a", what=what) as fd:
                 clean_partial(fd)
-    fref = _reference(features, "features file", ("keypoints", "descriptors"))
-    gref = _reference(global_features, "global features file", ("global_descriptor",))
+    fref = reference_group(features, "features file", ("keypoints", "descriptors"))
+    gref = reference_group(global_features, "global features file", ("global_descriptor",))
     if gref["shapes"]["global_descriptor"] != (gmodel.dim,):
         raise FormatError(f"global features file {global_features}: real descriptors are "
                           f"{gref['shapes']['global_descriptor']}, the fitted model {global_model_path} gives "
@@ -691,13 +692,13 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
             continue
         desc, glob, dense = describer(out, camera)
         kp = out["keypoints"].cpu().numpy().astype(np.float32)
-        feats = {"keypoints": _cast(kp, fref["dtypes"], "keypoints"),
-                 "descriptors": _cast(desc.astype(np.float32), fref["dtypes"], "descriptors"),
-                 "scores": _cast(out["scores"].cpu().numpy().astype(np.float32), fref["dtypes"], "scores"),
-                 "image_size": _cast(np.array([camera["width"], camera["height"]], np.int64), fref["dtypes"],
+        feats = {"keypoints": cast_like(kp, fref["dtypes"], "keypoints"),
+                 "descriptors": cast_like(desc.astype(np.float32), fref["dtypes"], "descriptors"),
+                 "scores": cast_like(out["scores"].cpu().numpy().astype(np.float32), fref["dtypes"], "scores"),
+                 "image_size": cast_like(np.array([camera["width"], camera["height"]], np.int64), fref["dtypes"],
                                      "image_size")}
         if "dense_descriptors" in fref["dtypes"] and dense is not None:
-            feats["dense_descriptors"] = _cast(dense.astype(np.float32), fref["dtypes"], "dense_descriptors")
+            feats["dense_descriptors"] = cast_like(dense.astype(np.float32), fref["dtypes"], "dense_descriptors")
         unc = fref["uncertainty"]
         attrs = {"rendernet_mode": mode, "checkpoint": ck_name, "local_teacher": str(local_teacher or ""),
                  "global_teacher": gmodel.kind, "global_source": global_source}
@@ -713,7 +714,7 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
                                               "scan": str(view.get("scan") or "")},
                         dataset_attrs={"camera": cam_attrs})
         with open_h5(global_features, "a", what="global features file") as fd:
-            write_group(fd, name, {"global_descriptor": _cast(glob.astype(np.float32), gref["dtypes"],
+            write_group(fd, name, {"global_descriptor": cast_like(glob.astype(np.float32), gref["dtypes"],
                                                               "global_descriptor")}, attrs=attrs)
         with open_h5(features, "a", what="features file") as fd:
             write_group(fd, name, feats, attrs=attrs,

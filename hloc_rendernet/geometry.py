@@ -100,7 +100,8 @@ def project(points_world: np.ndarray, camera: dict, cam_from_world: np.ndarray):
 
 def reprojection_inliers(cam_from_world: np.ndarray, points2d: np.ndarray, points3d: np.ndarray, camera: dict,
                          max_error: float) -> np.ndarray:
-    """(N,) bool: world points (N, 3) in front of the camera that project less than max_error px from points2d (N, 2)."""
+    """(N,) bool: the world points (N, 3) in front of the camera that project less than max_error px from their
+    points2d (N, 2), hloc's convention."""
     uv, depth = project(points3d, camera, cam_from_world)
     with np.errstate(invalid="ignore"):
         return (depth > 0) & (np.linalg.norm(uv - points2d, axis=1) < max_error)

@@ -181,16 +181,16 @@ class PoseRefiner:
             m = self.match(query, virtual, (vcam["width"], vcam["height"]))
             idx_q = np.flatnonzero(m > -1)
             log["num_matches"] = int(len(idx_q))
-            ret = estimate_pose(np.asarray(query["keypoints"], np.float64)[idx_q], virtual["points3d"][m[idx_q]],
-                                camera, pnp_conf)
+            rendered2d, rendered3d = np.asarray(query["keypoints"], np.float64)[idx_q], virtual["points3d"][m[idx_q]]
+            ret = estimate_pose(rendered2d, rendered3d, camera, pnp_conf)
             if ret is None:
                 log.update(reason="PnP failed", num_inliers=0, time_s=time.perf_counter() - start)
                 break
             T_new, inliers = ret
             n_new = int(inliers.sum())
             if rule == "shared_inliers":
-                p2d = np.concatenate([pooled["points2d"], np.asarray(query["keypoints"], np.float64)[idx_q]])
-                p3d = np.concatenate([pooled["points3d"], virtual["points3d"][m[idx_q]]])
+                p2d = np.concatenate([pooled["points2d"], rendered2d])
+                p3d = np.concatenate([pooled["points3d"], rendered3d])
                 shared_prev, shared_new = (int(reprojection_inliers(P, p2d, p3d, camera, pooled["max_error"]).sum())
                                            for P in (T, T_new))
                 log.update(shared_inliers=shared_new, previous_shared_inliers=shared_prev)

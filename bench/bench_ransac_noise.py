@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hloc_rendernet import evaluate, localize, logger, pose_refinement
+from hloc_rendernet import evaluate, localize, logger
 from hloc_rendernet.build_virtual_db import GEOMETRY_FILE
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import read_poses
@@ -65,7 +65,7 @@ def localize_with_seed(dataset, files: dict, outputs: Path, row: str, checkpoint
     for a PR row, the refinement conf the row uses now)."""
     logs = Path(f"{results}_logs.json")
     pr_row = (pipeline.ROWS[row] or {}).get("pr")
-    refinement = {**pose_refinement.default_conf, "matcher": files["matcher"]} if pr_row else None
+    refinement = pipeline.refinement_conf(files) if pr_row else None
     if results.exists() and logs.exists():
         written = json.loads(logs.read_text())
         if written["conf"].get("ransac_seed") == seed and written.get("refinement") == refinement:

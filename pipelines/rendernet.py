@@ -33,7 +33,7 @@ from hloc_rendernet import (build_virtual_db, evaluate, extract_features, extrac
 from hloc_rendernet import virtual_views as vv
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import list_h5_names
-from hloc_rendernet.pose_refinement import PoseRefiner
+from hloc_rendernet.pose_refinement import PoseRefiner, default_conf as refine_defaults
 from pipelines import inloc
 
 # The global descriptor of a virtual view (``build``): by default the database's global teacher (VLAD) on the
@@ -147,9 +147,13 @@ def localize_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, ch
     vdir = row_dir(outputs, row)  # VA + PR shares the virtual database of the VA row
     vdb = virtual_database(dataset, files, vdir, ckpt, spec["mode"], {**spec["build"], **(build_conf or {})},
                            virtual_conf)
-    refiner = PoseRefiner(dataset, vdb["features"], ckpt, {**(refine_conf or {}), "matcher": files["matcher"]}) \
-        if spec["pr"] else None
+    refiner = PoseRefiner(dataset, vdb["features"], ckpt, refinement_conf(files, refine_conf)) if spec["pr"] else None
     return localize_va(dataset, files, vdb, vdir, results, refiner, fallback=fallback, loc_conf=loc_conf)
+
+
+def refinement_conf(files: dict, refine_conf: dict | None = None) -> dict:
+    """The PoseRefiner conf of a PR row: the defaults, ``refine_conf`` over them, the pipeline's matcher."""
+    return {**refine_defaults, **(refine_conf or {}), "matcher": files["matcher"]}
 
 
 def results_name(files: dict, row: str) -> str:

@@ -217,11 +217,12 @@ class Matcher:
 
 
 class Config:
-    """One configuration's database side: retrieval, matcher, features and matches files, 3D, refiner."""
+    """One configuration's database side: retrieval, matcher, features and matches files, 3D, localization conf
+    (localize.confs["inloc"] over which its row's logged conf), refiner."""
 
     def __init__(self, name: str, files: dict, db_names: list[str], dataset, matcher_conf: dict, device,
-                 geometry: Path | None = None, refiner=None, whiten: bool = False):
-        self.name, self.refiner = name, refiner
+                 loc_conf: dict, geometry: Path | None = None, refiner=None, whiten: bool = False):
+        self.name, self.refiner, self.loc_conf = name, refiner, loc_conf
         self.retrieval = Retrieval(files["global_features"], db_names, whiten)
         self.matcher = Matcher(matcher_conf, files["features"], device)
         self.features = open_h5(files["features"], what="features file")
@@ -240,8 +241,8 @@ class Config:
 class Bench:
     """The configurations of one run and the instrumentation of localize / PoseRefiner that times their pieces."""
 
-    def __init__(self, dataset, extractor: QueryFeatures, configs: list[Config], k: int, loc_conf: dict, cuda: bool):
-        self.dataset, self.extractor, self.configs, self.k, self.loc_conf = dataset, extractor, configs, k, loc_conf
+    def __init__(self, dataset, extractor: QueryFeatures, configs: list[Config], k: int, cuda: bool):
+        self.dataset, self.extractor, self.configs, self.k = dataset, extractor, configs, k
         self.cuda, self.clock, self.in_pr = cuda, Clock(cuda), False
 
     def _timed(self, fn, step: str, before=None):
@@ -298,7 +299,7 @@ class Bench:
             cfg.matcher(query, retrieved, cfg.matches)
         with clock("localization"):
             log = localize.localize_query(query, camera, retrieved, cfg.db3d, cfg.features, cfg.matches,
-                                          self.loc_conf, cfg.refiner)
+                                          cfg.loc_conf, cfg.refiner)
         clock.sync()
         t = dict(clock.t)
         t["total"] = time.perf_counter() - start
@@ -431,19 +432,21 @@ def main(outputs: Path, dataset_dir: Path | None = None, num_queries: int = 10, 
                                    for k in ("pr_logs", "va", "baseline"))
     refine_conf = {**((pr_logs or {}).get("refinement") or {}), "matcher": files["matcher"],
                    **(refine_overrides or {}), "device": str(device)}
-    loc_conf = {**localize.confs["inloc"], **((pr_logs or va_logs or {}).get("conf") or {})}
+    # each configuration's PnP as its row ran (the VA rows' per-view hypotheses; localize_inloc's pooled RANSAC
+    # for the Baseline, whose logged conf is hloc's where hloc localized it)
+    va_conf = {**localize.confs["inloc"], **((pr_logs or va_logs or {}).get("conf") or {})}
+    base_conf = {**localize.confs["inloc"], "ransac_seed": va_conf["ransac_seed"]}
     local_conf = extract_features.with_resize_max(extract_features.confs[files["local"]], files["resize_max"])
     matcher_conf = match_features.confs[files["matcher"]]
 
     refiner = pr.PoseRefiner(dataset, files["va"]["features"], checkpoint, refine_conf)
-    configs = [Config("Baseline", files["baseline"], db_names, dataset, matcher_conf, device),
-               Config("VA", files["va"], db_names + virtual_names, dataset, matcher_conf, device,
+    configs = [Config("Baseline", files["baseline"], db_names, dataset, matcher_conf, device, base_conf),
+               Config("VA", files["va"], db_names + virtual_names, dataset, matcher_conf, device, va_conf,
                       geometry=files["va"]["geometry"], whiten=True),
-               Config("VA + PR", files["va"], db_names + virtual_names, dataset, matcher_conf, device,
+               Config("VA + PR", files["va"], db_names + virtual_names, dataset, matcher_conf, device, va_conf,
                       geometry=files["va"]["geometry"], refiner=refiner, whiten=True)]
     logs = {"Baseline": base_logs, "VA": va_logs, "VA + PR": pr_logs}
-    bench = Bench(dataset, QueryFeatures(local_conf, dataset_dir, device), configs, files["num_retrieved"],
-                  loc_conf, cuda)
+    bench = Bench(dataset, QueryFeatures(local_conf, dataset_dir, device), configs, files["num_retrieved"], cuda)
 
     queries = sorted(q for q in configs[0].pairs if q in set(dataset.query_names()))
     if not queries:
@@ -480,6 +483,7 @@ def main(outputs: Path, dataset_dir: Path | None = None, num_queries: int = 10, 
             "num_queries": len(subset), "repeats": repeats, "seed": seed, "warmup": warmup, "queries": subset,
             "num_retrieved": files["num_retrieved"], "local": files["local"], "resize_max": files["resize_max"],
             "global": files["global"], "matcher": files["matcher"], "refinement": refiner.conf,
+            "localization": {c.name: c.loc_conf for c in configs},
             "device": torch.cuda.get_device_name(device) if cuda else "cpu", "torch": torch.__version__,
             "threads": torch.get_num_threads(), "cpus": os.cpu_count(), "loadavg_start": loadavg_start,
             "loadavg_end": loadavg_end, "virtual_views": len(virtual_names),

@@ -42,7 +42,7 @@ def checkpoints_of(outputs: Path, rows, given: dict | None = None) -> dict:
     out = {}
     for row in rows:
         spec = pipeline.ROWS[row]
-        if spec is None or spec["checkpoint"] in (given or {}):
+        if spec is None or spec["checkpoint"] is None or spec["checkpoint"] in (given or {}):
             continue
         path = pipeline.trained_checkpoint(outputs, spec["checkpoint"])
         if not path.exists():
@@ -68,11 +68,13 @@ def localize_with_seed(dataset, files: dict, outputs: Path, row: str, checkpoint
     refinement = pipeline.refinement_conf(files) if pr_row else None
     if results.exists() and logs.exists():
         written = json.loads(logs.read_text())
-        if written["conf"].get("ransac_seed") == seed and written.get("refinement") == refinement:
+        hypotheses = {**localize.confs["inloc"], **((pipeline.ROWS[row] or {}).get("localize") or {})}["hypotheses"]
+        if (written["conf"].get("ransac_seed") == seed and written.get("refinement") == refinement
+                and written["conf"].get("hypotheses", "pooled") == hypotheses):
             return results
         logger.info("%s was written with other settings: localizing again.", results.name)
     loc_conf = {"ransac_seed": seed}
-    if pipeline.ROWS[row] is None:
+    if pipeline.ROWS[row] is None:  # the stock Baseline: our localize with localize_inloc's pooled PnP
         return localize.main(dataset.root, files["pairs"], files["features"], files["matches"], results,
                              dataset=dataset, conf=loc_conf)
     return pipeline.localize_row(dataset, files, outputs, row, checkpoints, results, loc_conf=loc_conf)
@@ -80,8 +82,13 @@ def localize_with_seed(dataset, files: dict, outputs: Path, row: str, checkpoint
 
 def check_reproduces(pipeline_results: Path, results: Path, tol: float = 1e-6) -> bool | None:
     """With the pipeline's own seed, the bench must give the pipeline's poses (else it measures another setup);
-    warns where they differ, None where the pipeline's file is absent."""
+    warns where they differ, None where the pipeline's file is absent or came from hloc's localize_inloc."""
     if not pipeline_results.exists():
+        return None
+    logs = Path(f"{pipeline_results}_logs.json")
+    if logs.exists() and json.loads(logs.read_text()).get("backend") == "hloc.localize_inloc":
+        logger.info("%s was localized by hloc's localize_inloc (its own RANSAC, no 0.5 px shift), not by our "
+                    "localize: not compared with %s.", pipeline_results.name, results.name)
         return None
     ours, theirs = read_poses(results), read_poses(pipeline_results)
     differ = sorted(q for q in set(ours) | set(theirs)
@@ -146,7 +153,7 @@ def main(outputs: Path, dataset_dir: Path, seeds=(0, 1, 2, 3), rows=DEFAULT_ROWS
         raise FileNotFoundError(f"checkpoints not found: {missing}")
     checkpoints = {**checkpoints_of(outputs, rows, given=checkpoints or {}), **(checkpoints or {})}
     for row in rows:
-        if pipeline.ROWS[row] is not None:
+        if (pipeline.ROWS[row] or {}).get("mode") is not None:
             check_virtual_database(outputs, row)
     dataset = dataset or InLocDataset(dataset_dir, cache_dir=outputs)
     files = pipeline.database_files(dataset, outputs, **{k: v for k, v in settings.items() if v is not None})

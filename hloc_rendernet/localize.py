@@ -10,6 +10,8 @@ memory does not grow with the database. Differences to localize_inloc, on purpos
   scaled to the image width), and the RANSAC threshold scales with the query width
   (48 px at 4032 px, as InLoc);
 - logs are JSON, and a query without usable matches is logged as failed instead of crashing.
+``hypotheses: per_view`` (the VA rows' conf, not localize_inloc's) adds one RANSAC per retrieved view to the
+pooled one and keeps the pose most pooled correspondences agree with (:func:`estimate_pose`).
 
 View augmentation (VA, the RenderNet paper): the pairs may name virtual views (``virtual/...``, built by
 :mod:`build_virtual_db` into the same features.h5). Their 2D-3D correspondences come from
@@ -33,7 +35,7 @@ import pycolmap
 from tqdm import tqdm
 
 from . import logger
-from .geometry import rotmat_to_qvec
+from .geometry import reprojection_inliers, rotmat_to_qvec
 from .io import FormatError, find_pair, open_h5, parse_retrieval, require_file, write_poses
 from .pose_refinement import floor_of
 
@@ -47,6 +49,10 @@ confs = {
         "min_inliers": 6,  # fewer inliers than this: the query is a failure
         "ransac_seed": 0,
         "fallback_to_retrieved": False,  # write the top retrieved view's pose for failures
+        # "pooled": one RANSAC over all correspondences (localize_inloc's). "per_view": also one RANSAC per
+        # retrieved view, every hypothesis scored on the pooled correspondences (see estimate_pose).
+        "hypotheses": "pooled",
+        "refine_iterations": 3,  # per_view: re-select the pooled inliers and refine, at most this many times
     },
 }
 
@@ -118,26 +124,92 @@ def ransac_max_error(camera: dict, conf: dict) -> float:
     return conf["ransac_max_error_at_4032"] * camera["width"] / 4032.0
 
 
-def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: dict, conf: dict):
-    """PnP with pycolmap on hloc-convention 2D points (N, 2) and world points (N, 3).
+HYPOTHESES = ("pooled", "per_view")
 
-    Returns (cam_from_world 4 x 4, inlier mask (N,)) or None when PnP fails.
-    """
-    if len(points2d) < conf["min_correspondences"]:
-        return None
+
+def _colmap_camera(camera: dict) -> pycolmap.Camera:
+    return pycolmap.Camera(model=camera["model"], width=camera["width"], height=camera["height"],
+                           params=camera["params"])
+
+
+def _estimation_options(camera: dict, conf: dict) -> pycolmap.AbsolutePoseEstimationOptions:
     options = pycolmap.AbsolutePoseEstimationOptions()
     options.ransac.max_error = ransac_max_error(camera, conf)
     options.ransac.random_seed = conf["ransac_seed"]
-    cam = pycolmap.Camera(model=camera["model"], width=camera["width"], height=camera["height"],
-                          params=camera["params"])
+    return options
+
+
+def _matrix(rigid) -> np.ndarray:
+    T = np.eye(4)
+    T[:3] = rigid.matrix()
+    return T
+
+
+def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: dict, conf: dict,
+                  groups: np.ndarray | None = None):
+    """PnP with pycolmap on hloc-convention 2D points (N, 2) and world points (N, 3).
+
+    groups: (N,) the retrieved view of each correspondence, used by ``conf["hypotheses"] == "per_view"``
+    (:func:`_best_of_views`); ignored by "pooled".
+    Returns (cam_from_world 4 x 4, inlier mask (N,)) or None when PnP fails.
+    """
+    if conf.get("hypotheses", "pooled") not in HYPOTHESES:
+        raise ValueError(f"Unknown hypotheses {conf['hypotheses']!r} in the localization conf (one of {HYPOTHESES})")
+    if len(points2d) < conf["min_correspondences"]:
+        return None
     ret = pycolmap.estimate_and_refine_absolute_pose(
         np.ascontiguousarray(points2d + 0.5, dtype=np.float64),
-        np.ascontiguousarray(points3d, dtype=np.float64), cam, options)
-    if ret is None or ret["num_inliers"] < conf["min_inliers"]:
+        np.ascontiguousarray(points3d, dtype=np.float64), _colmap_camera(camera), _estimation_options(camera, conf))
+    pooled = None if ret is None else (_matrix(ret["cam_from_world"]), np.asarray(ret["inlier_mask"], bool))
+    if conf.get("hypotheses", "pooled") == "per_view" and groups is not None:
+        pooled = _best_of_views(points2d, points3d, groups, camera, conf, pooled)
+    if pooled is None or pooled[1].sum() < conf["min_inliers"]:
         return None
-    T = np.eye(4)
-    T[:3] = ret["cam_from_world"].matrix()
-    return T, np.asarray(ret["inlier_mask"], bool)
+    return pooled
+
+
+def _best_of_views(points2d, points3d, groups, camera, conf, pooled):
+    """The pooled RANSAC's pose or one of a RANSAC per view: the one most pooled correspondences agree with.
+
+    Why: with 40 views pooled, the true pose's inliers can be under 1% of the correspondences, and a RANSAC of
+    10,000 three-point samples then rarely draws an all-inlier sample; it returns a smaller consensus (often
+    one twin room's). Within one view the inlier ratio is that view's, so its RANSAC finds its pose. Each
+    hypothesis is scored by its inliers among *all* correspondences (the pooled RANSAC's own objective), and the
+    winner refined on them (pycolmap, inliers re-selected after each refinement).
+    points2d (N, 2), points3d (N, 3), groups (N,); pooled: the pooled RANSAC's (T, mask) or None.
+    """
+    max_error = ransac_max_error(camera, conf)
+    cam, options = _colmap_camera(camera), _estimation_options(camera, conf)
+    p2d = np.ascontiguousarray(points2d + 0.5, dtype=np.float64)
+    p3d = np.ascontiguousarray(points3d, dtype=np.float64)
+    candidates = [pooled[0]] if pooled is not None else []
+    for g in np.unique(groups):
+        idx = np.flatnonzero(groups == g)
+        if len(idx) < conf["min_correspondences"]:
+            continue
+        ret = pycolmap.estimate_absolute_pose(p2d[idx], p3d[idx], cam, options)
+        if ret is not None and ret["num_inliers"] >= conf["min_inliers"]:
+            candidates.append(_matrix(ret["cam_from_world"]))
+    if not candidates:
+        return None
+    scores = [int(reprojection_inliers(T, points2d, points3d, camera, max_error).sum()) for T in candidates]
+    best = int(np.argmax(scores))  # first of the best: the pooled RANSAC's pose on a tie
+    if best == 0 and pooled is not None:
+        return pooled
+    T = candidates[best]
+    inliers = reprojection_inliers(T, points2d, points3d, camera, max_error)
+    for _ in range(conf.get("refine_iterations", 3)):
+        ref = pycolmap.refine_absolute_pose(pycolmap.Rigid3d(T[:3]), p2d, p3d, inliers, cam)
+        if ref is None:
+            break
+        T_new = _matrix(ref["cam_from_world"])
+        new_inliers = reprojection_inliers(T_new, points2d, points3d, camera, max_error)
+        if new_inliers.sum() < inliers.sum():  # the refinement must not lose the consensus it started from
+            break
+        T, stable, inliers = T_new, np.array_equal(new_inliers, inliers), new_inliers
+        if stable:
+            break
+    return T, inliers
 
 
 def correspondences_from_retrieved(query: str, retrieved: list[str], world_xyz, feature_file, match_file,
@@ -192,7 +264,7 @@ def localize_query(query: str, camera: dict, retrieved: list[str], world_xyz, fe
         query, retrieved, world_xyz, feature_file, match_file, conf["skip_matches"], kpq)
     log = {"retrieved": per_view, "num_matches": int(sum(v["matches"] for v in per_view)),
            "num_correspondences": int(len(p2d)), "camera": camera}
-    ret = estimate_pose(p2d, p3d, camera, conf)
+    ret = estimate_pose(p2d, p3d, camera, conf, groups=source)
     if ret is None:
         log.update(success=False, num_inliers=0,
                    reason="no usable matches" if len(p2d) < conf["min_correspondences"] else "PnP failed")
@@ -280,6 +352,9 @@ if __name__ == "__main__":
     parser.add_argument("--skip_matches", type=int)
     parser.add_argument("--virtual_geometry", type=Path, help="virtual-geometry.h5 of the virtual views in the pairs (VA)")
     parser.add_argument("--refine_checkpoint", type=Path, help="RenderNet checkpoint: refine the poses (PR)")
+    parser.add_argument("--hypotheses", choices=HYPOTHESES, default=confs["inloc"]["hypotheses"],
+                        help="pooled: one RANSAC over all correspondences (localize_inloc's); per_view: also one per "
+                        "retrieved view, the hypothesis most pooled correspondences agree with kept (the VA rows')")
     parser.add_argument("--fallback_to_retrieved", action="store_true",
                         help="write the top retrieved view's pose for failed queries (complete submissions)")
     args = parser.parse_args()
@@ -290,5 +365,5 @@ if __name__ == "__main__":
         from .pose_refinement import PoseRefiner
         refiner = PoseRefiner(dataset, args.features, args.refine_checkpoint)
     main(args.dataset_dir, args.retrieval, args.features, args.matches, args.results, args.skip_matches,
-         conf={"fallback_to_retrieved": args.fallback_to_retrieved}, dataset=dataset,
+         conf={"fallback_to_retrieved": args.fallback_to_retrieved, "hypotheses": args.hypotheses}, dataset=dataset,
          virtual_geometry=args.virtual_geometry, refiner=refiner)

@@ -40,6 +40,13 @@ from pipelines import inloc
 # view's own local descriptors (RenderNet_L's revised ones; the projected ones for "w/o local"), since the learned
 # RenderNet_G does not learn our database-fitted VLAD (see the README): its row is kept beside them.
 TEACHER_GLOBAL = {"rendernet_global": "teacher", "projected_global": "teacher"}
+# The PnP of the VA rows (over localize.confs["inloc"]): besides the pooled RANSAC, one RANSAC per retrieved view,
+# the hypothesis most pooled correspondences agree with kept (localize.estimate_pose). Chosen on the development
+# set (the demo seeds); the "Baseline (per-view hypotheses)" row gives the stock baseline the same PnP, so that
+# the table separates what VA adds from what the PnP adds.
+VA_LOCALIZATION = {"hypotheses": "per_view"}
+# Row name -> spec. None: the stock baseline (pipelines.inloc; hloc's localize_inloc where hloc is installed).
+# mode None: the baseline's own files localized by our localize with the spec's "localize" conf.
 ROWS = {
     "Baseline": None,
     "VA (RenderImageNet)": {"mode": "render_image", "checkpoint": "render_image", "pr": False, "build": {}},
@@ -48,13 +55,18 @@ ROWS = {
     "VA (RenderNet w/o local)": {"mode": "projected", "checkpoint": "finetune", "pr": False, "build": TEACHER_GLOBAL},
     "VA (RenderNet w/o finetune)": {"mode": "rendernet", "checkpoint": "pretrain", "pr": False,
                                     "build": TEACHER_GLOBAL},
-    # not a row of the paper: retrieval of the virtual views by the learned RenderNet_G (the paper's design)
+    # not rows of the paper: retrieval of the virtual views by the learned RenderNet_G (the paper's design), and
+    # the baseline with the VA rows' PnP
     "VA (RenderNet, learned RenderNet_G)": {"mode": "rendernet", "checkpoint": "finetune", "pr": False,
                                             "build": {"rendernet_global": "rendernet_g"}, "tag": "-g"},
+    "Baseline (per-view hypotheses)": {"mode": None, "checkpoint": None, "pr": False},
 }
+for _spec in ROWS.values():
+    if _spec is not None:
+        _spec["localize"] = VA_LOCALIZATION
 PAPER_ROWS = ("Baseline", "VA (RenderImageNet)", "VA (RenderNet)", "VA + PR (full RenderNet)",
               "VA (RenderNet w/o local)", "VA (RenderNet w/o finetune)")  # the paper's Table II
-DEMO_ROWS = ("Baseline", "VA (RenderNet)", "VA + PR (full RenderNet)")
+DEMO_ROWS = ("Baseline", "Baseline (per-view hypotheses)", "VA (RenderNet)", "VA + PR (full RenderNet)")
 # where train_checkpoints trains each network in OUTPUTS: {checkpoint key: (run folder, stage)}
 TRAINED = {"pretrain": ("train-rendernet", "pretrain"), "finetune": ("train-rendernet", "finetune"),
            "render_image": ("train-render-image", "finetune")}
@@ -140,9 +152,13 @@ def localize_va(dataset: InLocDataset, files: dict, vdb: dict, row_dir: Path, re
 def localize_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, checkpoints: dict, results: Path,
                  fallback: bool = False, refine_conf: dict | None = None, build_conf: dict | None = None,
                  virtual_conf: dict | None = None, loc_conf: dict | None = None) -> Path:
-    """Localize every query as one VA row of :data:`ROWS` does, into ``results`` (its virtual database, in
-    OUTPUTS/virtual, built or reused); returns ``results``."""
+    """Localize every query as one row of :data:`ROWS` does, into ``results`` (a VA row's virtual database, in
+    OUTPUTS/virtual, built or reused); returns ``results``. loc_conf: over the row's ``localize`` conf."""
     spec = ROWS[row]
+    loc_conf = {**spec["localize"], **(loc_conf or {})}
+    if spec["mode"] is None:  # a baseline with our localize: the baseline's own pairs, features and matches
+        return localize.main(dataset.root, files["pairs"], files["features"], files["matches"], results,
+                             dataset=dataset, conf={**loc_conf, "fallback_to_retrieved": fallback})
     ckpt = checkpoints.get(spec["checkpoint"])
     vdir = row_dir(outputs, row)  # VA + PR shares the virtual database of the VA row
     vdb = virtual_database(dataset, files, vdir, ckpt, spec["mode"], {**spec["build"], **(build_conf or {})},
@@ -164,7 +180,7 @@ def results_name(files: dict, row: str) -> str:
 
 def run_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, checkpoints: dict, gt: Path | None,
             refine_conf: dict | None = None, build_conf: dict | None = None, virtual_conf: dict | None = None):
-    """One VA row of :data:`ROWS`; returns its evaluation (None without ground truth)."""
+    """One row of :data:`ROWS` other than the stock Baseline; returns its evaluation (None without ground truth)."""
     results = localize_row(dataset, files, outputs, row, checkpoints, outputs / results_name(files, row),
                            fallback=gt is None, refine_conf=refine_conf, build_conf=build_conf,
                            virtual_conf=virtual_conf)
@@ -244,7 +260,7 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
         results["Baseline"] = inloc.run(dataset_dir, outputs, gt, row="Baseline", backend=backend, **inloc_kwargs)
     dataset = InLocDataset(dataset_dir, cache_dir=outputs)
     files = database_files(dataset, outputs, **{k: v for k, v in inloc_kwargs.items() if v is not None})
-    need = {ROWS[r]["checkpoint"] for r in rows if ROWS[r] is not None}
+    need = {ROWS[r]["checkpoint"] for r in rows if ROWS[r] is not None and ROWS[r]["checkpoint"] is not None}
     checkpoints = dict(checkpoints or {})
     missing = tuple(sorted(need - set(checkpoints)))
     if missing:
@@ -274,13 +290,14 @@ if __name__ == "__main__":
     parser.add_argument("--checkpoint", type=Path, help="fine-tuned RenderNet checkpoint (VA and VA + PR rows)")
     parser.add_argument("--pretrain_checkpoint", type=Path, help="RenderNet before fine-tuning (w/o finetune row)")
     parser.add_argument("--render_image_checkpoint", type=Path, help="RenderImageNet checkpoint")
-    parser.add_argument("--rows", nargs="+", choices=list(ROWS), help="default: all (--ablation) or VA, VA + PR")
+    parser.add_argument("--rows", nargs="+", choices=list(ROWS),
+                        help=f"default: all (--ablation) or {', '.join(DEMO_ROWS)}")
     parser.add_argument("--ablation", action="store_true", help="every row of the paper's Table II")
     parser.add_argument("--virtual_conf", type=Path, help="virtual views YAML (default confs/virtual_views.yaml)")
     args = inloc.add_arguments(parser).parse_args()
     ckpts = {k: v for k, v in (("finetune", args.checkpoint), ("pretrain", args.pretrain_checkpoint),
                                ("render_image", args.render_image_checkpoint)) if v is not None}
-    rows = args.rows or (list(ROWS) if args.ablation else ["Baseline", "VA (RenderNet)", "VA + PR (full RenderNet)"])
+    rows = args.rows or (list(ROWS) if args.ablation else list(DEMO_ROWS))
     run(args.dataset, args.outputs, args.gt, rows, ckpts,
         virtual_conf=vv.load_conf(args.virtual_conf) if args.virtual_conf else None,
         local=args.local, global_=args.global_, matcher=args.matcher, num_retrieved=args.num_retrieved,

@@ -119,3 +119,34 @@ def test_estimate_pose_recovers_truth():
     dt, dr = pose_error(T_est, T)
     assert dt < 1e-3 and dr < 1e-2 and inliers[20:].all()
     assert estimate_pose(uv[:3], pts[:3], camera, confs["inloc"]) is None
+
+
+def test_per_view_hypotheses_find_a_pose_the_pooled_ransac_misses():
+    """One view's 60 correct matches among 30 views of wrong ones (0.4% inliers in the pool): the pooled RANSAC's
+    10,000 samples miss them; a RANSAC in that view finds the pose, which the pooled correspondences then
+    confirm. Without groups, "per_view" is the pooled RANSAC; an unknown mode is a clear error."""
+    rng = np.random.default_rng(3)
+    camera = make_camera(4032, 3024, 3136.0)
+    T = pose_matrix(look_at_rotation(20, 3), [0.5, 0.1, -0.4])
+    center, forward = camera_center(T), T[2, :3]
+    pts = center + forward * rng.uniform(2, 8, (400, 1)) + rng.normal(0, 1.5, (400, 3))
+    uv, depth = project(pts, camera, T)
+    keep = (depth > 0) & (uv[:, 0] > 0) & (uv[:, 0] < 4031) & (uv[:, 1] > 0) & (uv[:, 1] < 3023)
+    good_uv, good_pts = uv[keep][:200], pts[keep][:200]
+    good_uv[60:] += rng.uniform(-500, 500, (140, 2))  # the view's own mismatches: 30% inliers in it
+    wrong_uv = rng.uniform([0, 0], [4031, 3023], (30 * 500, 2))  # 30 views of random 2D-3D pairs
+    wrong_pts = center + rng.normal(0, 6, (30 * 500, 3))
+    uv2d, p3d = np.concatenate([good_uv, wrong_uv]), np.concatenate([good_pts, wrong_pts])
+    groups = np.concatenate([np.zeros(200, int), 1 + np.arange(30 * 500) // 500])
+    conf = {**confs["inloc"], "hypotheses": "per_view"}
+    pooled = estimate_pose(uv2d, p3d, camera, confs["inloc"], groups=groups)
+    assert pooled is None or pose_error(pooled[0], T)[0] > 1.0  # the case this mode is for
+    T_est, inliers = estimate_pose(uv2d, p3d, camera, conf, groups=groups)
+    dt, dr = pose_error(T_est, T)
+    assert dt < 0.01 and dr < 0.1 and inliers[:60].all() and inliers.sum() < 90
+    without = estimate_pose(uv2d, p3d, camera, conf)
+    assert (without is None) == (pooled is None)
+    if pooled is not None:
+        np.testing.assert_array_equal(without[0], pooled[0])
+    with pytest.raises(ValueError, match="hypotheses"):
+        estimate_pose(uv2d, p3d, camera, {**conf, "hypotheses": "per_cluster"}, groups=groups)

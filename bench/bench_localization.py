@@ -7,9 +7,10 @@ order rotating from query to query so that no configuration always meets the cac
 - Baseline: the query's local features (its image read, resized by the folder's ``resize_max`` and described,
   as extract_features does); retrieval (what pairs_from_retrieval does for one query: its stored global
   descriptor against the database's, top-k); matching of its k pairs (match_features' model on the stored
-  features); 2D-3D + PnP (:func:`localize.localize_query`);
+  features); 2D-3D + PnP (:func:`localize.localize_query`, localize_inloc's pooled RANSAC);
 - VA: the same against the real + virtual views (the PCA whitening learned once on all their descriptors, as
-  the pipeline does), localized with the virtual geometry;
+  the pipeline does), localized with the virtual geometry and the VA rows' PnP (the conf of its logs: the
+  per-view hypotheses);
 - VA + PR: VA, then :meth:`PoseRefiner.refine`, its pieces timed apart: the source views (read or LRU-cached),
   the render, RenderNet_L (the rest of ``describe``), the matching and the PnP.
 

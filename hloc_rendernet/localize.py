@@ -172,8 +172,8 @@ def _best_of_views(points2d, points3d, groups, camera, conf, pooled):
     """The pooled RANSAC's pose or one of a RANSAC per view: the one most pooled correspondences agree with.
 
     Why: with 40 views pooled, the true pose's inliers can be under 1% of the correspondences, and a RANSAC of
-    10,000 three-point samples then rarely draws an all-inlier sample; it returns a smaller consensus (often
-    one twin room's). Within one view the inlier ratio is that view's, so its RANSAC finds its pose. Each
+    10,000 three-point samples then rarely draws an all-inlier sample and returns a smaller consensus. Within
+    one view the inlier ratio is that view's, so its RANSAC finds the pose that view supports. Each
     hypothesis is scored by its inliers among *all* correspondences (the pooled RANSAC's own objective), and the
     winner refined on them (pycolmap, inliers re-selected after each refinement).
     points2d (N, 2), points3d (N, 3), groups (N,); pooled: the pooled RANSAC's (T, mask) or None.

@@ -3,7 +3,8 @@
     python -m pipelines.synthetic [--preset demo|benchmark|tiny] [--seed N] [--outputs DIR]
         [--baseline_only | --ablation]
 
-By default: the Baseline, VA (RenderNet) and VA + PR (full RenderNet) rows, after training RenderNet on the
+By default: the Baseline, Baseline (per-view hypotheses), VA (RenderNet) and VA + PR (full RenderNet) rows
+(:data:`pipelines.rendernet.DEMO_ROWS`), after training RenderNet on the
 generated ScanNet-layout sequences and fine-tuning it on the generated database (``TRAIN``: the preset's
 training size over confs/train_cpu.yaml). ``--ablation``: every row of the paper's Table II
 (:data:`pipelines.rendernet.ROWS`), RenderImageNet trained too; ``--baseline_only``: the Baseline row.

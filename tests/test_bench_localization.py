@@ -16,6 +16,7 @@ from pipelines import rendernet as pipeline
 from test_build_virtual_db import SEED, TEACHERS, TruePoses
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
+PV_ROW = "Baseline (per-view hypotheses)"
 
 
 class LevelCutouts(TruePoses):
@@ -52,10 +53,13 @@ def test_table_has_the_three_configurations_with_positive_times(ablation, tmp_pa
         assert f"| {row} |" in res["table"]
         assert res["summary"][row]["median_s"] > 0
     assert json.loads((tmp_path / "bench.json").read_text())["summary"].keys() == set(BL.CONFIGS)
+    # each configuration times its own row's PnP: localize_inloc's pooled RANSAC for the Baseline
+    assert res["meta"]["localization"]["Baseline"]["hypotheses"] == "pooled"
+    assert res["meta"]["localization"]["VA + PR"]["hypotheses"] == pipeline.VA_LOCALIZATION["hypotheses"]
 
 
 def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ablation, tmp_path):
-    kwargs = dict(seeds=(0, 1), rows=("Baseline", BL.PR_ROW), json_path=tmp_path / "noise.json",
+    kwargs = dict(seeds=(0, 1), rows=("Baseline", PV_ROW, BL.PR_ROW), json_path=tmp_path / "noise.json",
                   dataset=ablation["dataset"], checkpoints={"finetune": ablation["ckpt"]},
                   num_retrieved=3, resize_max=320)
     res = BN.main(ablation["out"], ablation["ds"], **kwargs)
@@ -66,6 +70,11 @@ def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ab
         logs = json.loads((noise_dir / f"{pipeline.row_slug(BL.PR_ROW)}-seed{seed}.txt_logs.json").read_text())
         assert logs["conf"]["ransac_seed"] == seed and logs["refinement"] is not None
         assert set(res["evals"][BL.PR_ROW][seed]) >= {"all"}
+        assert logs["conf"]["hypotheses"] == "per_view"
+        base = json.loads((noise_dir / f"baseline-seed{seed}.txt_logs.json").read_text())
+        assert base["conf"]["hypotheses"] == "pooled" and base["conf"]["ransac_seed"] == seed
+        per_view = json.loads((noise_dir / f"{pipeline.row_slug(PV_ROW)}-seed{seed}.txt_logs.json").read_text())
+        assert per_view["conf"]["hypotheses"] == "per_view" and per_view["retrieval"] == base["retrieval"]
     stamp = (noise_dir / "baseline-seed1.txt").stat().st_mtime_ns
     BN.main(ablation["out"], ablation["ds"], **kwargs)
     assert (noise_dir / "baseline-seed1.txt").stat().st_mtime_ns == stamp  # reused, not localized again
@@ -75,8 +84,14 @@ def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ab
     stale = json.loads(pr_logs.read_text())
     stale["refinement"]["accept"] = "always"
     pr_logs.write_text(json.dumps(stale))
+    # and one written with the pooled PnP (before the VA rows' per-view hypotheses)
+    pv_logs = noise_dir / f"{pipeline.row_slug(PV_ROW)}-seed1.txt_logs.json"
+    stale = json.loads(pv_logs.read_text())
+    stale["conf"].pop("hypotheses")
+    pv_logs.write_text(json.dumps(stale))
     BN.main(ablation["out"], ablation["ds"], **kwargs)
     assert json.loads(pr_logs.read_text())["refinement"]["accept"] == "shared_inliers"
+    assert json.loads(pv_logs.read_text())["conf"]["hypotheses"] == "per_view"
     assert (noise_dir / "baseline-seed1.txt").stat().st_mtime_ns == stamp
 
 
@@ -103,3 +118,5 @@ def test_ransac_noise_check_reproduces_flags_a_different_pose(tmp_path):
     assert BN.check_reproduces(tmp_path / "a.txt", tmp_path / "b.txt") is True
     assert BN.check_reproduces(tmp_path / "a.txt", tmp_path / "c.txt") is False
     assert BN.check_reproduces(tmp_path / "missing.txt", tmp_path / "a.txt") is None
+    (tmp_path / "c.txt_logs.json").write_text(json.dumps({"backend": "hloc.localize_inloc"}))
+    assert BN.check_reproduces(tmp_path / "c.txt", tmp_path / "a.txt") is None  # hloc's RANSAC: not comparable

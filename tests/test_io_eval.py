@@ -150,3 +150,31 @@ def test_per_view_hypotheses_find_a_pose_the_pooled_ransac_misses():
         np.testing.assert_array_equal(without[0], pooled[0])
     with pytest.raises(ValueError, match="hypotheses"):
         estimate_pose(uv2d, p3d, camera, {**conf, "hypotheses": "per_cluster"}, groups=groups)
+
+
+def _hold_open(path, ready, release):
+    with h5py.File(path, "r", libver="latest"):
+        ready.set()
+        release.wait(30)
+
+
+def test_open_h5_names_a_file_another_process_holds(tmp_path):
+    """HDF5's file lock is not corruption: the error says another process has the file open."""
+    import multiprocessing as mp
+    path = tmp_path / "feats.h5"
+    with h5py.File(path, "w") as f:
+        f["x"] = 1
+    ctx = mp.get_context("spawn")
+    ready, release = ctx.Event(), ctx.Event()
+    holder = ctx.Process(target=_hold_open, args=(str(path), ready, release))
+    holder.start()
+    try:
+        assert ready.wait(30)
+        with pytest.raises(OSError, match="feats.h5 is open in another process") as err:
+            io.open_h5(path, "a", what="features file")
+        assert not isinstance(err.value, io.FormatError)
+    finally:
+        release.set()
+        holder.join(30)
+    with io.open_h5(path, "a") as f:  # released: opens, nothing was harmed
+        assert f["x"][()] == 1

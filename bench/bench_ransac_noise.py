@@ -68,7 +68,7 @@ def localize_with_seed(dataset, files: dict, outputs: Path, row: str, checkpoint
     refinement = pipeline.refinement_conf(files) if pr_row else None
     if results.exists() and logs.exists():
         written = json.loads(logs.read_text())
-        hypotheses = {**localize.confs["inloc"], **((pipeline.ROWS[row] or {}).get("localize") or {})}["hypotheses"]
+        hypotheses = pipeline.localization_conf(row)["hypotheses"]
         if (written["conf"].get("ransac_seed") == seed and written.get("refinement") == refinement
                 and written["conf"].get("hypotheses", "pooled") == hypotheses):
             return results

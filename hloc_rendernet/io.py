@@ -51,8 +51,10 @@ def open_h5(path: Path, mode: str = "r", what: str = "HDF5 file") -> h5py.File:
         return h5py.File(str(path), mode, libver="latest")
     except OSError as e:
         if "unable to lock file" in str(e):  # HDF5's file lock: the file is fine, another process holds it
-            raise OSError(f"{what} {path} is open in another process ({'reading' if mode != 'r' else 'writing'} "
-                          f"it); run one job per output folder at a time: {e}") from e
+            # a reader blocks writers and a writer blocks readers: opened to read, the other one is writing
+            doing = "writing it" if mode == "r" else "reading or writing it"
+            raise OSError(f"{what} {path} is open in another process ({doing}); run one job per output folder at "
+                          f"a time: {e}") from e
         raise FormatError(f"{what} {path} is not a readable HDF5 file (truncated or corrupt?): {e}") from e
 
 

@@ -192,12 +192,11 @@ def _best_of_views(points2d, points3d, groups, camera, conf, pooled):
             candidates.append(_matrix(ret["cam_from_world"]))
     if not candidates:
         return None
-    scores = [int(reprojection_inliers(T, points2d, points3d, camera, max_error).sum()) for T in candidates]
-    best = int(np.argmax(scores))  # first of the best: the pooled RANSAC's pose on a tie
+    agree = [reprojection_inliers(T, points2d, points3d, camera, max_error) for T in candidates]
+    best = int(np.argmax([a.sum() for a in agree]))  # first of the best: the pooled RANSAC's pose on a tie
     if best == 0 and pooled is not None:
         return pooled
-    T = candidates[best]
-    inliers = reprojection_inliers(T, points2d, points3d, camera, max_error)
+    T, inliers = candidates[best], agree[best]
     for _ in range(conf.get("refine_iterations", 3)):
         ref = pycolmap.refine_absolute_pose(pycolmap.Rigid3d(T[:3]), p2d, p3d, inliers, cam)
         if ref is None:
@@ -206,7 +205,8 @@ def _best_of_views(points2d, points3d, groups, camera, conf, pooled):
         new_inliers = reprojection_inliers(T_new, points2d, points3d, camera, max_error)
         if new_inliers.sum() < inliers.sum():  # the refinement must not lose the consensus it started from
             break
-        T, stable, inliers = T_new, np.array_equal(new_inliers, inliers), new_inliers
+        stable = np.array_equal(new_inliers, inliers)
+        T, inliers = T_new, new_inliers
         if stable:
             break
     return T, inliers

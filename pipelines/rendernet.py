@@ -46,7 +46,7 @@ TEACHER_GLOBAL = {"rendernet_global": "teacher", "projected_global": "teacher"}
 # the table separates what VA adds from what the PnP adds.
 VA_LOCALIZATION = {"hypotheses": "per_view"}
 # Row name -> spec. None: the stock baseline (pipelines.inloc; hloc's localize_inloc where hloc is installed).
-# mode None: the baseline's own files localized by our localize with the spec's "localize" conf.
+# mode None: the baseline's own files localized by our localize with the VA rows' PnP (localization_conf).
 ROWS = {
     "Baseline": None,
     "VA (RenderImageNet)": {"mode": "render_image", "checkpoint": "render_image", "pr": False, "build": {}},
@@ -61,9 +61,6 @@ ROWS = {
                                             "build": {"rendernet_global": "rendernet_g"}, "tag": "-g"},
     "Baseline (per-view hypotheses)": {"mode": None, "checkpoint": None, "pr": False},
 }
-for _spec in ROWS.values():
-    if _spec is not None:
-        _spec["localize"] = VA_LOCALIZATION
 PAPER_ROWS = ("Baseline", "VA (RenderImageNet)", "VA (RenderNet)", "VA + PR (full RenderNet)",
               "VA (RenderNet w/o local)", "VA (RenderNet w/o finetune)")  # the paper's Table II
 DEMO_ROWS = ("Baseline", "Baseline (per-view hypotheses)", "VA (RenderNet)", "VA + PR (full RenderNet)")
@@ -153,9 +150,9 @@ def localize_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, ch
                  fallback: bool = False, refine_conf: dict | None = None, build_conf: dict | None = None,
                  virtual_conf: dict | None = None, loc_conf: dict | None = None) -> Path:
     """Localize every query as one row of :data:`ROWS` does, into ``results`` (a VA row's virtual database, in
-    OUTPUTS/virtual, built or reused); returns ``results``. loc_conf: over the row's ``localize`` conf."""
+    OUTPUTS/virtual, built or reused); returns ``results``. loc_conf: over :func:`localization_conf`."""
     spec = ROWS[row]
-    loc_conf = {**spec["localize"], **(loc_conf or {})}
+    loc_conf = {**localization_conf(row), **(loc_conf or {})}
     if spec["mode"] is None:  # a baseline with our localize: the baseline's own pairs, features and matches
         return localize.main(dataset.root, files["pairs"], files["features"], files["matches"], results,
                              dataset=dataset, conf={**loc_conf, "fallback_to_retrieved": fallback})
@@ -165,6 +162,12 @@ def localize_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, ch
                            virtual_conf)
     refiner = PoseRefiner(dataset, vdb["features"], ckpt, refinement_conf(files, refine_conf)) if spec["pr"] else None
     return localize_va(dataset, files, vdb, vdir, results, refiner, fallback=fallback, loc_conf=loc_conf)
+
+
+def localization_conf(row: str) -> dict:
+    """The localize conf a row runs with: localize_inloc's pooled PnP for the stock Baseline, the VA rows' PnP
+    (:data:`VA_LOCALIZATION`) for every other row."""
+    return {**localize.confs["inloc"], **(VA_LOCALIZATION if ROWS[row] is not None else {})}
 
 
 def refinement_conf(files: dict, refine_conf: dict | None = None) -> dict:

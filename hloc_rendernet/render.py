@@ -343,7 +343,7 @@ def _sample_xyz(xyz: torch.Tensor, uv: torch.Tensor, mode: str) -> torch.Tensor:
 
 
 def _source_cells(src: SourceView, conf: dict):
-    """World points (P, 3) and descriptors (n, P) of a source's dense map, ``feature_supersample``^2 per cell."""
+    """World points (P, 3) and descriptors (P, n) of a source's dense map, ``feature_supersample``^2 per cell."""
     key = ("cells", conf["feature_stride"], conf["cell_offset"], conf["feature_supersample"],
            conf["normalize_features"])
     if key in src._cache:
@@ -369,22 +369,54 @@ def _source_cells(src: SourceView, conf: dict):
     inside = (uv[:, 0] > -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < H - 0.5)
     pts = _sample_xyz(src.xyz, uv, "nearest")
     valid = inside & torch.isfinite(pts).all(-1)
-    out = (pts[valid], desc[:, valid])
+    # descriptors stored per point (P, n): the render gathers and sums rows, not strided columns
+    out = (pts[valid], desc[:, valid].T.contiguous())
     src._cache[key] = out
     return out
 
 
 def _source_points(src: SourceView):
-    """Valid world points (P, 3), colours (P, 3) and their depth in the source camera (P,)."""
+    """Valid world points (P, 3), colours (P, 3), their depth in the source camera (P,) and their bounding
+    box (2, 3) float64 (min, max)."""
     if "points" not in src._cache:
         pts = src.xyz.reshape(-1, 3)
-        valid = torch.isfinite(pts).all(-1)
-        pts = pts[valid]
-        col = src.image.reshape(3, -1).T[valid].float()
+        valid = torch.nonzero(torch.isfinite(pts).all(-1)).squeeze(1)
+        pts = pts.index_select(0, valid)  # index_select: many times faster than a boolean mask on the CPU
+        col = src.image.reshape(3, -1).T.float().index_select(0, valid)
         T = src.cam_from_world.float()
         z = pts @ T[2, :3] + T[2, 3]
-        src._cache["points"] = (pts, col, z)
+        box = torch.stack([pts.min(0).values, pts.max(0).values]).double() if len(pts) else None
+        src._cache["points"] = (pts, col, z, box)
     return src._cache["points"]
+
+
+def _source_keypoints(src: SourceView, mode: str):
+    """The keypoints' world points (N, 3) (NaN where unknown) and their descriptors (N, n) (float32)."""
+    key = ("keypoints", mode)
+    if key not in src._cache:
+        p3 = _sample_xyz(src.xyz, src.keypoints.float(), mode)
+        src._cache[key] = (p3, src.sparse_descriptors().T.float().contiguous())
+    return src._cache[key]
+
+
+def _outside(box: Optional[torch.Tensor], P: torch.Tensor, W: int, H: int, min_depth: float) -> bool:
+    """True when no point of the box (2, 3) (min, max) can land in a pixel of the W x H target of the (3, 4)
+    projection P: the whole box lies beyond one side of the frustum (z <= min_depth, u < 0, u >= W z, v < 0,
+    or v >= H z, with uvw = P [X; 1]), by a margin far above the float32 rounding of the projection.
+
+    A linear function's extremes over a box are at its corners (the 8 corners in float64), so a True is
+    exact: skipping the source changes nothing.
+    """
+    if box is None:
+        return True
+    corners = torch.stack(torch.meshgrid(box[:, 0], box[:, 1], box[:, 2], indexing="ij"), -1).reshape(-1, 3)
+    Pd = P.double()
+    uvw = corners @ Pd[:, :3].T + Pd[:, 3]  # (8, 3)
+    scale = corners.abs().max(0).values @ Pd[:, :3].abs().T + Pd[:, 3].abs()  # (3,) magnitude of the terms
+    tol = 1e-4 * float(scale.max()) + 1e-6
+    u, v, z = uvw[:, 0], uvw[:, 1], uvw[:, 2]
+    return bool((z.max() < min_depth - tol) | (u.max() < -tol) | ((u - W * z).min() > tol)
+                | (v.max() < -tol) | ((v - H * z).min() > tol))
 
 
 def _focal(K: torch.Tensor) -> torch.Tensor:
@@ -532,15 +564,12 @@ def render_batch(target_cameras: Sequence[dict], target_poses, sources: Sequence
     rel, tol_abs, min_depth = conf["depth_tolerance"], conf["depth_tolerance_abs"], conf["min_depth"]
     R_max = int(conf["zbuffer_radius"])
     HW = H * W
-    trash = B * HW  # invalid points go to an extra bin, dropped at the end (no compaction)
+    trash = B * HW  # visible(): projections outside the target read the extra inf bin of the depth
 
-    def to_pixels(uv, z, b, homogeneous=False):
-        """Linear pixel index over the batch (``trash`` where invalid) and validity of projections.
-
-        uv (P, 2) hloc convention and z (P,), or with ``homogeneous`` uv = K X (P, 2) before the division
-        by z: the pixel of a point is round(uv) = floor(K X / z) (ties up).
-        """
-        uvi = (uv / z[:, None]).floor_() if homogeneous else (uv + 0.5).floor_()
+    def to_pixels(uv, z, b):
+        """Linear pixel index over the batch (``trash`` where invalid) and validity of projections uv (P, 2)
+        (hloc convention) of depth z (P,): the pixel of a point is round(uv) (ties up)."""
+        uvi = (uv + 0.5).floor_()
         ui, vi = uvi[:, 0], uvi[:, 1]
         ok = (z > min_depth) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)  # False for NaN
         if HW < 2 ** 24:  # exact in float32 (integers below 2^24)
@@ -550,51 +579,67 @@ def render_batch(target_cameras: Sequence[dict], target_poses, sources: Sequence
         return idx, ok
 
     # --- colours and the coarse depth -------------------------------------------------------
-    zb = torch.full((B * HW + 1,), float("inf"), device=device)
-    pairs = []
+    # Each source's points are projected once and compacted to those that land in the target (the rest
+    # can neither write a depth nor a colour); a source whose bounding box lies outside the target's
+    # frustum is skipped whole (see _outside).
+    zb = torch.full((B * HW,), float("inf"), device=device)
+    splats = []  # (b, source index, selected points, their pixel, depth, (pixel, depth, radius) of big ones)
     for b, srcs in enumerate(sources):
-        for s in srcs:
-            pts, col, z_src = _source_points(s)
+        for j, s in enumerate(srcs):
+            pts, col, z_src, box = _source_points(s)
+            if _outside(box, Ps[b], W, H, min_depth):
+                continue
             uvw = torch.addmm(Ps[b][:, 3], pts, Ps[b][:, :3].T)
             z = uvw[:, 2]
-            idx, _ = to_pixels(uvw[:, :2], z, b, homogeneous=True)
+            uvi = (uvw[:, :2] / z[:, None]).floor_()  # the pixel of a point: round(K X / z - 0.5), ties up
+            ui, vi = uvi[:, 0], uvi[:, 1]
+            ok = (z > min_depth) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)  # False for NaN
+            sel = torch.nonzero(ok).squeeze(1)
+            z = z.index_select(0, sel)
+            idx = (ui + vi * W).index_select(0, sel).long() + b * HW  # exact: integers below 2^24
             zb.scatter_reduce_(0, idx, z, reduce="amin", include_self=True)
             big = None
             if R_max > 0:  # target pixels per source pixel -> splat radius of the coarse depth
-                mag = z_src / z * (_focal(Ks[b]) / _focal(_tensor(camera_matrix(s.camera), device=device)))
+                mag = z_src.index_select(0, sel) / z * (_focal(Ks[b]) / _focal(_tensor(camera_matrix(s.camera), device=device)))
                 rad = torch.ceil((mag - 1.1) / 2).clamp_(0, R_max)
                 # only the points with a radius > 0 take part in the dilation passes: keep just those
-                sel = torch.nonzero((rad > 0) & (idx != trash)).squeeze(1)
-                big = (idx[sel], z[sel], rad[sel])
-            pairs.append((idx, z, col, big))
-    zbuf = zb[:-1].view(B, 1, H, W)
-    r_used = int(max(float(big[2].max()) if big is not None and len(big[2]) else 0.0 for *_, big in pairs))
-    for r in range(1, r_used + 1):
-        zr = torch.full((B * HW + 1,), float("inf"), device=device)
-        for *_, (idx, z, rad) in pairs:
-            zr.scatter_reduce_(0, torch.where(rad == r, idx, trash), z, reduce="amin", include_self=True)
-        if bool(torch.isfinite(zr[:-1]).any()):
-            zbuf = torch.minimum(zbuf, _min_filter(zr[:-1].view(B, 1, H, W), r))
+                bsel = torch.nonzero(rad > 0).squeeze(1)
+                big = (idx.index_select(0, bsel), z.index_select(0, bsel), rad.index_select(0, bsel))
+            splats.append((b, j, sel, idx, z, big))
+    zbuf = zb.view(B, 1, H, W)
+    r_used = int(max([float(big[2].max()) for *_, big in splats if big is not None and len(big[2])] or [0]))
+    # The depths of radius r dilated by a (2r + 1)^2 minimum: min over r of minfilter_r(z_r). A minimum filter
+    # of radius r is r of radius 1 (exactly: a minimum is exact), so the union is computed from the largest
+    # radius down, min(z_r, minfilter_1(...)), with one radius-1 filter per level.
+    acc = None
+    for r in range(r_used, 0, -1):
+        zr = torch.full((B * HW,), float("inf"), device=device)
+        for *_, (idx, z, rad) in (sp for sp in splats if sp[-1] is not None):
+            at = torch.nonzero(rad == r).squeeze(1)
+            zr.scatter_reduce_(0, idx.index_select(0, at), z.index_select(0, at), reduce="amin", include_self=True)
+        zr = zr.view(B, 1, H, W)
+        acc = zr if acc is None else torch.minimum(zr, _min_filter(acc, 1))
+    if acc is not None:
+        zbuf = torch.minimum(zbuf, _min_filter(acc, 1))
     if conf["fill_cracks"]:
         zbuf = _fill_cracks(zbuf)
     zbuf = zbuf.view(B, H, W)
     zflat = torch.cat([zbuf.reshape(-1), zbuf.new_full((1,), float("inf"))])
-    count = torch.zeros(B * HW + 1, device=device)
-    csum = torch.zeros((B * HW + 1, 3), device=device)
-    for idx, z, col, _ in pairs:
-        keep = z <= zflat[idx] * (1 + rel) + tol_abs
-        idx = torch.where(keep, idx, trash)
-        count += torch.bincount(idx, minlength=B * HW + 1)
-        csum.index_add_(0, idx, col)
-    count, csum = count[:-1], csum[:-1]
+    count = torch.zeros(B * HW, device=device)
+    csum = torch.zeros((B * HW, 3), device=device)
+    for b, j, sel, idx, z, _ in splats:
+        keep = torch.nonzero(z <= zflat.index_select(0, idx) * (1 + rel) + tol_abs).squeeze(1)
+        idx = idx.index_select(0, keep)
+        count += torch.bincount(idx, minlength=B * HW)
+        csum.index_add_(0, idx, _source_points(sources[b][j])[1].index_select(0, sel.index_select(0, keep)))
     image = (csum / count.clamp(min=1)[:, None]).view(B, H, W, 3).permute(0, 3, 1, 2)
     image_mask = (count > 0).view(B, H, W)
-    del pairs
+    del splats
 
     def visible(uv, z, b):
         """Mask of projections inside the target and not occluded (depth test against the coarse depth)."""
         pidx, ok = to_pixels(uv, z, b)
-        return ok & (z <= zflat[pidx] * (1 + rel) + tol_abs)
+        return ok & (z <= zflat.index_select(0, pidx) * (1 + rel) + tol_abs)
 
     # --- dense features at 1/stride ----------------------------------------------------------
     s_, o_ = conf["feature_stride"], conf["cell_offset"]
@@ -607,12 +652,13 @@ def render_batch(target_cameras: Sequence[dict], target_poses, sources: Sequence
             cx = pixel_to_cell(uv[:, 0], w_t, W, s_, o_).round()
             cy = pixel_to_cell(uv[:, 1], h_t, H, s_, o_).round()
             ok = visible(uv, z, b) & (cx >= 0) & (cx <= w_t - 1) & (cy >= 0) & (cy <= h_t - 1)
-            cidx_l.append(b * h_t * w_t + cy[ok].long() * w_t + cx[ok].long())
-            desc_l.append(desc[:, ok])
-    cidx, desc = torch.cat(cidx_l), torch.cat(desc_l, 1)
+            sel = torch.nonzero(ok).squeeze(1)
+            cidx_l.append(b * h_t * w_t + cy.index_select(0, sel).long() * w_t + cx.index_select(0, sel).long())
+            desc_l.append(desc.index_select(0, sel))
+    cidx, desc = torch.cat(cidx_l), torch.cat(desc_l)
     ccount = torch.bincount(cidx, minlength=B * h_t * w_t).to(desc.dtype)
-    fsum = torch.zeros((n, B * h_t * w_t), device=device, dtype=desc.dtype).index_add_(1, cidx, desc)
-    features = (fsum / ccount.clamp(min=1)).view(n, B, h_t, w_t).permute(1, 0, 2, 3)
+    fsum = torch.zeros((B * h_t * w_t, n), device=device, dtype=desc.dtype).index_add_(0, cidx, desc)
+    features = (fsum / ccount.clamp(min=1)[:, None]).view(B, h_t, w_t, n).permute(0, 3, 1, 2).contiguous()
     feature_mask = (ccount > 0).view(B, h_t, w_t)
 
     # --- keypoints -----------------------------------------------------------------------------
@@ -623,22 +669,23 @@ def render_batch(target_cameras: Sequence[dict], target_poses, sources: Sequence
         for j, s in enumerate(srcs):
             if len(s.keypoints) == 0:
                 continue
-            p3 = _sample_xyz(s.xyz, s.keypoints.float(), conf["keypoint_xyz"])
+            p3, sdesc = _source_keypoints(s, conf["keypoint_xyz"])
             uv, z = _project(p3, Ks[b], Ts[b])
             ok = torch.isfinite(p3).all(-1) & visible(uv, z, b)
             ok &= (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < H - 0.5)
             sel = torch.nonzero(ok).squeeze(1)
-            kp_l.append(uv[sel]); p3_l.append(p3[sel]); sc_l.append(s.scores[sel].float())
+            kp_l.append(uv.index_select(0, sel)); p3_l.append(p3.index_select(0, sel))
+            sc_l.append(s.scores.index_select(0, sel).float())
             src_l.append(torch.full_like(sel, j)); ski_l.append(sel)
-            de_l.append(s.sparse_descriptors()[:, sel].float())
+            de_l.append(sdesc.index_select(0, sel))
         if kp_l:
             kp, p3, sc = torch.cat(kp_l), torch.cat(p3_l), torch.cat(sc_l)
-            src, ski, de = torch.cat(src_l), torch.cat(ski_l), torch.cat(de_l, 1)
+            src, ski, de = torch.cat(src_l), torch.cat(ski_l), torch.cat(de_l)
         else:
             kp, p3 = torch.zeros((0, 2), device=device), torch.zeros((0, 3), device=device)
             sc = torch.zeros(0, device=device)
             src = ski = torch.zeros(0, dtype=torch.long, device=device)
-            de = torch.zeros((n, 0), device=device)
+            de = torch.zeros((0, n), device=device)
         m = merge_keypoints(kp, sc, src, float(conf["merge_radius"]))
         sel = torch.nonzero(m).squeeze(1)
         order = torch.from_numpy(np.lexsort((ski[sel].cpu().numpy(), src[sel].cpu().numpy(),
@@ -650,6 +697,6 @@ def render_batch(target_cameras: Sequence[dict], target_poses, sources: Sequence
             "image": image[b], "image_mask": image_mask[b], "depth": zbuf[b],
             "features": features[b], "feature_mask": feature_mask[b],
             "keypoints": kp[sel], "points3d": p3[sel], "source": src[sel], "source_keypoint": ski[sel],
-            "scores": sc[sel], "descriptors": de[:, sel],
+            "scores": sc[sel], "descriptors": de[sel].T.contiguous(),
         })
     return outputs

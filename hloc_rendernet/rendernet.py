@@ -327,6 +327,96 @@ class RenderNet(BaseModel):
             return self.maxpool(self.relu(self.bn1(self.conv1(x)))).contiguous()
         return self.maxpool(self.relu(self.bn1(self.conv1(x))))
 
+    # -- folded inference path (CPU, eval, no grad) ---------------------------------------------
+
+    def _conv_bn_pairs(self) -> list[tuple[nn.Conv2d, nn.BatchNorm2d]]:
+        """Every (convolution, the BatchNorm right after it) of the backbone and the trunks."""
+        pairs = [(self.conv1, self.bn1)]
+        for layer in (self.layer1, self.layer2, self.layer3, self.layer4):
+            for blk in layer:
+                pairs += [(blk.conv1, blk.bn1), (blk.conv2, blk.bn2)]
+                if blk.downsample is not None:
+                    pairs.append((blk.downsample[0], blk.downsample[1]))
+        for seq in (*self.local_trunk, self.global_adapter):
+            pairs.append((seq[0], seq[1]))
+        return pairs
+
+    def _folded(self) -> dict:
+        """{conv: (weight, bias)} with each eval-mode BatchNorm folded into its convolution, channels-last.
+
+        conv(x, w) * a + b with a = gamma / sqrt(var + eps), b = beta - mean * a (PyTorch's own eval BN) is
+        conv(x, w a) + b: the same values up to float32 rounding, without the BN passes (about 15% of a CPU
+        forward). Cached; the key is every source tensor's identity, storage and version counter, so that
+        loading a state dict, an optimizer step, ``to(device)`` or an in-place change of a weight or a running
+        statistic refreshes it. A BN's running statistics change in a training-mode forward without a version
+        bump, so :meth:`train` / :meth:`eval` and every training-mode forward drop the cache. Writes through
+        ``tensor.data`` bypass version counters: call :meth:`train` or :meth:`eval` after such a write.
+        """
+        pairs = self._conv_bn_pairs()
+        key = tuple((id(t), t.data_ptr(), t._version) for c, bn in pairs
+                    for t in (c.weight, bn.weight, bn.bias, bn.running_mean, bn.running_var))
+        cache = getattr(self, "_folded_cache", None)
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        with torch.inference_mode(False), torch.no_grad():  # plain tensors, usable outside inference mode
+            folded = {}
+            for conv, bn in pairs:
+                a = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+                w = (conv.weight * a.view(-1, 1, 1, 1)).contiguous(memory_format=torch.channels_last)
+                b = bn.bias - bn.running_mean * a
+                if conv.bias is not None:
+                    b = b + conv.bias * a
+                folded[conv] = (w, b)
+        self._folded_cache = (key, folded)
+        return folded
+
+    @staticmethod
+    def _conv(conv: nn.Conv2d, x: torch.Tensor, folded: dict) -> torch.Tensor:
+        w, b = folded[conv]
+        return F.conv2d(x, w, b, conv.stride, conv.padding)
+
+    def _block_folded(self, blk: BasicBlock, x: torch.Tensor, folded: dict) -> torch.Tensor:
+        identity = x if blk.downsample is None else self._conv(blk.downsample[0], x, folded)
+        out = self._conv(blk.conv1, x, folded).relu_()
+        return self._conv(blk.conv2, out, folded).add_(identity).relu_()
+
+    def _use_folded(self, x: torch.Tensor) -> bool:
+        """The folded path runs in CPU inference: eval mode (BN uses its running statistics) without grad."""
+        return x.device.type == "cpu" and not self.training and not torch.is_grad_enabled()
+
+    def train(self, mode: bool = True):
+        self._folded_cache = None  # see _folded
+        return super().train(mode)
+
+    def _trunk(self, x: torch.Tensor, fp: torch.Tensor, fm: torch.Tensor):
+        """(L's trunk output (B, local_dim, Hp/8, Wp/8), the global features (B, 512, Hp/32, Wp/32)) of the
+        network input x (B, 4, Hp, Wp) and F_p, its mask fp (B, n, Hp/8, Wp/8), fm (B, 1, Hp/8, Wp/8)."""
+        if not self._use_folded(x):
+            if self.training:
+                self._folded_cache = None  # the running statistics may change (see _folded)
+            y = self._stem(x)
+            y = self.layer2(self.layer1(y))  # (B, 128, Hp/8, Wp/8)
+            fused = torch.cat([y, fp, fm], 1)
+            return self.local_trunk(fused), self.layer4(self.layer3(self.global_adapter(fused)))
+        # Every convolution with its BN folded in, channels-last throughout (oneDNN's native layout on the
+        # CPU: no reorder of activations per convolution), ReLU and residual sums in place.
+        folded = self._folded()
+        cl = torch.channels_last
+        y = self._conv(self.conv1, x.contiguous(memory_format=cl), folded).relu_()
+        y = self.maxpool(y)
+        for layer in (self.layer1, self.layer2):
+            for blk in layer:
+                y = self._block_folded(blk, y, folded)
+        fused = torch.cat([y, fp.contiguous(memory_format=cl), fm.contiguous(memory_format=cl)], 1)
+        t = fused
+        for seq in self.local_trunk:
+            t = self._conv(seq[0], t, folded).relu_()
+        g = self._conv(self.global_adapter[0], fused, folded).relu_()
+        for layer in (self.layer3, self.layer4):
+            for blk in layer:
+                g = self._block_folded(blk, g, folded)
+        return t, g
+
     def _forward(self, data):
         image, feats = data["image"].float(), data["features"].float()
         B, _, H, W = image.shape
@@ -355,21 +445,17 @@ class RenderNet(BaseModel):
             x, img_mask = F.pad(x, pad), F.pad(img_mask, pad)
             fp, fm = F.pad(feats, pad8), F.pad(f_mask, pad8)
 
-        y = self._stem(torch.cat([x, img_mask], 1))
-        y = self.layer2(self.layer1(y))  # (B, 128, Hp/8, Wp/8)
-        fused = torch.cat([y, fp, fm], 1)
+        t, g = self._trunk(torch.cat([x, img_mask], 1), fp, fm)
 
         # RenderNet_L.
-        t = self.local_trunk(fused)
         synth = self.head(t)
         if self.conf["residual"]:
             dense = fp + fm * self.correction(t) + (1 - fm) * synth
         else:
             dense = synth
-        dense = dense[..., :h, :w]
+        dense = dense[..., :h, :w].contiguous()
 
-        # RenderNet_G.
-        g = self.layer4(self.layer3(self.global_adapter(fused)))  # (B, 512, Hp/32, Wp/32)
+        # RenderNet_G: g (B, 512, Hp/32, Wp/32).
         if self.global_reduce is not None:
             g = F.normalize(F.relu(self.global_reduce(g)), dim=1)
             g = F.normalize(self.gem(g), dim=-1)

@@ -147,7 +147,7 @@ def test_checkpoint_round_trip(tmp_path):
 
 
 def test_inference_stem_matches_plain_path():
-    """The channels-last stem used in CPU inference (no grad) gives the plain forward's outputs."""
+    """The channels-last, BN-folded path used in CPU inference (no grad) gives the plain forward's outputs."""
     torch.manual_seed(0)
     net = RenderNet({"descriptor_dim": 64, "global_dim": 32}).eval()
     for m in net.modules():  # non-trivial BN statistics
@@ -159,5 +159,7 @@ def test_inference_stem_matches_plain_path():
         fast = net(data)
     with torch.enable_grad():  # the plain path (as in training)
         plain = net(data)
-    for k in ("dense_descriptors", "global_descriptor", "descriptors"):  # bit-identical on our CPUs
-        assert torch.allclose(fast[k], plain[k].detach(), rtol=1e-5, atol=1e-6), k
+    for k in ("dense_descriptors", "global_descriptor", "descriptors"):  # equal up to float32 rounding: the
+        # inference path folds each BN into its convolution (max abs difference 3.6e-6 of outputs up to 4.1 here)
+        ref = plain[k].detach()
+        assert float((fast[k] - ref).abs().max()) <= 1e-5 * float(ref.abs().max()), k

@@ -1,6 +1,17 @@
 """Cost of a virtual view (render + RenderNet) beside the teacher, and peak memory of a virtual-database build.
 
-Uses a generated ``benchmark`` run (dataset + the real database's hloc files) READ-ONLY: the builds run on
+Without ``--run`` (the default): **synthetic views only**, no files needed. Four cutouts of a generated floor
+(``synthetic.build_floor``, the ``tiny`` preset's geometry) are ray-cast at each ``--sizes`` (default 512x384,
+the ``benchmark`` preset's cutout size) with XFeat's dense map and keypoints, and a target 0.5 m off the scan
+is rendered from them; the RenderNet is untrained with seeded weights. Render / RenderNet / sampling are timed
+at each ``--threads`` (median over ``--reps``, one warm-up). With ``--against GITREF`` the same timings of the
+renderer and RenderNet of that commit (``git archive`` of its ``hloc_rendernet`` into a temporary folder,
+imported under another name) run interleaved with today's in one process, with the ratios and the largest
+output differences:
+
+    python -m bench.bench_rendernet [--sizes 512x384] [--threads 1] [--reps 15] [--against HEAD~3]
+
+With ``--run DIR``: uses a generated ``benchmark`` run (dataset + the real database's hloc files) READ-ONLY: the builds run on
 copies of features.h5 / global-feats.h5 / the fitted global model in ``--workdir`` (default
 outputs/bench_rendernet, which also keeps the cutout poses recovered from XYZcut: about 2 minutes the first time).
 
@@ -25,7 +36,7 @@ teachers so the build accepts it: ``global_dim`` = the fitted global model's dim
 teachers ``{"local": "xfeat", "global": <kind>, "global_fitted_on": <its fitted_on>}``; ``--checkpoint`` uses
 a trained one instead (it must match ``--global``, e.g. a gem-teacher checkpoint with ``--global gem``).
 
-    python -m bench.bench_rendernet [--run /work/bench_runs/v3-benchmark-0] [--global vlad] [--views 3]
+    python -m bench.bench_rendernet --run RUN [--global vlad] [--views 3]
         [--reps 5] [--threads 1 2] [--sizes 640x480 native] [--memory_views 16] [--build_threads T]
         [--workdir DIR] [--no_speed] [--no_memory]
 
@@ -306,6 +317,110 @@ def print_memory(results, n: int, threads: int):
               f"({100 * (b['maxrss_mb'] / a['maxrss_mb'] - 1):+.1f}%) for {b['written'] - a['written']} more views.")
 
 
+
+# ---------------------------------------------------------------------------------------------
+# Synthetic mode (no --run)
+
+
+def synthetic_case(size, seed: int = 0, k: int = 4):
+    """(target camera, target cam_from_world, k SourceViews) of a generated floor at size (W, H)."""
+    from hloc_rendernet.geometry import look_at_rotation, pose_matrix
+    from hloc_rendernet.render import select_sources
+    from hloc_rendernet.datasets import synthetic
+    scene = synthetic.build_floor("tiny", seed, "DUC1")
+    cam = synthetic.cutout_camera({"base": "tiny", "cutout_size": tuple(size)})
+    teacher = XFeat({"dense": True, "max_keypoints": 4096}).eval()
+    cands = [(si, yaw, synthetic.cutout_pose(T_ws, yaw, 0))
+             for si, (_, T_ws) in enumerate(scene.scans) for yaw in synthetic.CUTOUT_YAWS]
+    T_ws = scene.scans[0][1]
+    c = T_ws[:3, 3] + np.array([0.4, 0.3, 0.0])
+    R = look_at_rotation(15, 0) @ T_ws[:3, :3].T
+    target = pose_matrix(R, -R @ c)
+    srcs = []
+    for i in select_sources(target, np.stack([p for *_, p in cands]), k=k):
+        si, yaw, T = cands[i]
+        rgb, xyz = synthetic.render_view(scene, cam, T)
+        x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255
+        with torch.no_grad():
+            f = teacher({"image": x})
+        srcs.append(SourceView.from_arrays(rgb, xyz, cam, T, f, name=f"{si}/{yaw}"))
+    return cam, target, srcs
+
+
+def import_ref(ref: str, tmp: Path):
+    """(render module, rendernet module) of the commit ``ref``, imported as package ``hloc_rendernet_ref``."""
+    import importlib
+    root = Path(__file__).resolve().parents[1]
+    tar = subprocess.run(["git", "-C", str(root), "archive", ref, "hloc_rendernet"], check=True,
+                         capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(tmp)], input=tar, check=True)
+    (tmp / "hloc_rendernet").rename(tmp / "hloc_rendernet_ref")
+    sys.path.insert(0, str(tmp))
+    return importlib.import_module("hloc_rendernet_ref.render"), importlib.import_module("hloc_rendernet_ref.rendernet")
+
+
+def bench_synthetic(sizes, threads, reps: int, seed: int, against: str | None):
+    from hloc_rendernet import render as render_mod, rendernet as net_mod
+    impls = {"new": (render_mod, net_mod)}
+    tmp = tempfile.TemporaryDirectory()
+    if against:
+        impls = {"ref": import_ref(against, Path(tmp.name)), **impls}
+    torch.manual_seed(seed)
+    state = None
+    for size in sizes:
+        cam, T, srcs0 = synthetic_case(size or (512, 384), seed)
+        W, H = cam["width"], cam["height"]
+        run = {}
+        for name, (rm, nm) in impls.items():
+            srcs = [rm.SourceView(s.image, s.xyz, s.camera, s.cam_from_world, s.dense, s.keypoints, s.scores,
+                                  s.descriptors, s.name) for s in srcs0]
+            net = nm.RenderNet({"descriptor_dim": 64, "global_dim": 256}).eval()
+            state = net.state_dict() if state is None else state
+            net.load_state_dict(state)  # the same seeded weights for every implementation
+            net.eval()
+            run[name] = (rm, nm, srcs, net)
+        for t in threads:
+            torch.set_num_threads(t)
+            times = {name: {"render": [], "forward": [], "sampling": []} for name in run}
+            outs = {}
+            with torch.inference_mode():
+                for rep in range(reps + 1):  # the first is a warm-up; implementations alternate
+                    for name, (rm, nm, srcs, net) in run.items():
+                        dt_r, out = timed(lambda: rm.render(cam, T, srcs), torch.device("cpu"))
+                        dt_f, pred = timed(lambda: net(nm.network_inputs([out])), torch.device("cpu"))
+                        kp = out["keypoints"][None].float()
+                        dt_s, desc = timed(lambda: nm.keypoint_descriptors(
+                            pred["dense_descriptors"], out["features"][None].float(),
+                            out["feature_mask"][None, None].float(), out["descriptors"][None].float(), kp, (W, H),
+                            build_conf["local_descriptors"], net.sampler), torch.device("cpu"))
+                        outs[name] = (out, pred, desc)
+                        if rep:
+                            for k, v in (("render", dt_r), ("forward", dt_f), ("sampling", dt_s)):
+                                times[name][k].append(v)
+            print(f"\nSynthetic view {W}x{H}, {t} thread(s), {len(srcs0)} sources, "
+                  f"{len(outs['new'][0]['keypoints'])} keypoints, coverage "
+                  f"{100 * float(outs['new'][0]['image_mask'].float().mean()):.0f}%; median / min ms over {reps} "
+                  f"reps (load avg {load()})")
+            print("| code | render | RenderNet fwd | sampling | total |")
+            print("|---|---|---|---|---|")
+            for name, tt in times.items():
+                total = [a + b + c for a, b, c in zip(tt["render"], tt["forward"], tt["sampling"])]
+                print(f"| {against if name == 'ref' else 'working tree'} | {fmt(tt['render'])} | "
+                      f"{fmt(tt['forward'])} | {fmt(tt['sampling'])} | {fmt(total)} |")
+            if "ref" in times:
+                med = {n: {k: np.median(v) for k, v in tt.items()} for n, tt in times.items()}
+                ratio = {k: med["new"][k] / med["ref"][k] for k in med["new"]}
+                tot = sum(med["new"].values()) / sum(med["ref"].values())
+                print("ratios new / ref (medians): " + ", ".join(f"{k} {v:.2f}" for k, v in ratio.items())
+                      + f", total {tot:.2f}")
+                (o_r, p_r, d_r), (o_n, p_n, d_n) = outs["ref"], outs["new"]
+                diff = {k: float((o_n[k].double() - o_r[k].double()).abs().nan_to_num(0).max())
+                        if o_n[k].numel() else 0.0 for k in o_r if o_r[k].shape == o_n[k].shape}
+                diff.update({f"net.{k}": float((p_n[k] - p_r[k]).abs().max()) for k in p_r})
+                diff["sampled descriptors"] = float((d_n - d_r).abs().max())
+                print("max abs differences new - ref: " + ", ".join(f"{k} {v:.2g}" for k, v in diff.items()))
+    tmp.cleanup()
+
 # ---------------------------------------------------------------------------------------------
 # Main
 
@@ -373,16 +488,19 @@ def parse_size(s: str):
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--run", type=Path, default=Path("/work/bench_runs/v3-benchmark-0"),
-                        help="a benchmark run: dataset/ + the real database's hloc files (read only)")
+    parser.add_argument("--run", type=Path,
+                        help="a benchmark run: dataset/ + the real database's hloc files (read only); without it, "
+                             "synthetic views only (see the docstring)")
+    parser.add_argument("--against", help="synthetic mode: a git commit whose renderer and RenderNet run "
+                                          "interleaved with the working tree's")
     parser.add_argument("--data", type=Path, help="dataset dir (default RUN/dataset)")
     parser.add_argument("--global", dest="global_name", default="vlad", choices=["vlad", "gem"])
     parser.add_argument("--checkpoint", type=Path, help="RenderNet checkpoint (default: an untrained one)")
-    parser.add_argument("--sizes", nargs="+", default=["640x480", "native"],
-                        help="WxH, or 'native' (the cutouts' size)")
-    parser.add_argument("--threads", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--sizes", nargs="+", help="WxH, or 'native' (the cutouts' size); default 640x480 native "
+                                                  "with --run, 512x384 without")
+    parser.add_argument("--threads", nargs="+", type=int, help="default 1 2 with --run, 1 without")
     parser.add_argument("--views", type=int, default=3, help="virtual views timed")
-    parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--reps", type=int, help="default 5 with --run, 15 without")
     parser.add_argument("--memory_views", type=int, default=16, help="N: builds of N and 4N views")
     parser.add_argument("--inloc_views", type=int, default=INLOC_VIEWS)
     parser.add_argument("--seed", type=int, default=0)
@@ -395,6 +513,13 @@ if __name__ == "__main__":
     parser.add_argument("--no_memory", action="store_true")
     parser.add_argument("--no_cuda", action="store_true")
     args = parser.parse_args()
+    if args.run is None:
+        bench_synthetic([parse_size(s) for s in args.sizes or ["512x384"]], args.threads or [1], args.reps or 15,
+                        args.seed, args.against)
+        sys.exit(0)
+    if args.against:
+        parser.error("--against compares on synthetic views: leave out --run")
+    args.sizes, args.threads, args.reps = args.sizes or ["640x480", "native"], args.threads or [1, 2], args.reps or 5
     main(args.run, args.data or args.run / "dataset", args.global_name, args.checkpoint,
          [parse_size(s) for s in args.sizes], args.threads, args.views, args.reps, args.memory_views, args.seed,
          args.workdir, args.inloc_views, not args.no_speed, not args.no_memory, not args.no_cuda, args.build_threads)

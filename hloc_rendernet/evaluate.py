@@ -2,13 +2,25 @@
 
 Accuracy = percentage of ground-truth queries whose estimated pose is within each
 (position, rotation) threshold, per floor (``DUC1``/``DUC2``... read from the query name)
-and overall. Queries missing from the results count as failures.
+and overall. Queries missing from the results count as failures; results of queries the
+ground truth lacks are counted, printed and not scored (an error with ``strict``).
+
+Thresholds (``--thresholds``): ``inloc`` (default), InLoc's leaderboard's (0.25 m, 10°) / (0.5 m, 10°) /
+(1 m, 10°), at which the numbers the RenderNet paper quotes for other methods were scored; ``paper``, the
+ones printed in the paper's tables, (0.25 m, 2°) / (0.5 m, 5°) / (5 m, 10°), which are Aachen's.
+
+    python -m hloc_rendernet.evaluate --results R --gt G [--name ROW] [--json OUT/eval.json]
+        [--thresholds inloc|paper] [--strict]
+
+The JSON file: ``{"thresholds": {"name", "values": [[m, deg], ...]}, "ROW": {"DUC1": [a1, a2, a3], ...,
+"all": [...], "details": {...}}, ...}``; rows are added or replaced, never scored at two threshold sets.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 from pathlib import Path
 
@@ -16,10 +28,48 @@ import numpy as np
 
 from . import logger
 from .geometry import pose_error
-from .io import read_poses
+from .io import FormatError, read_poses
 
-THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # (m, deg), the paper's and InLoc's
+THRESHOLD_SETS = {  # (m, deg) per threshold
+    "inloc": ((0.25, 10.0), (0.5, 10.0), (1.0, 10.0)),  # InLoc's leaderboard (visuallocalization.net)
+    "paper": ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0)),  # printed in the RenderNet paper: Aachen's
+}
+THRESHOLD_LABELS = {"inloc": "InLoc's thresholds", "paper": "the paper's (Aachen's) thresholds",
+                    "custom": "custom thresholds"}
+DEFAULT_THRESHOLDS = "inloc"
+THRESHOLDS = THRESHOLD_SETS[DEFAULT_THRESHOLDS]
+# eval.json files written before the record existed hold rows scored at the then only set, the paper's
+LEGACY_THRESHOLDS = "paper"
+THRESHOLDS_KEY = "thresholds"
 FLOOR_PATTERN = r"(DUC\d+)"
+
+
+def resolve_thresholds(thresholds=DEFAULT_THRESHOLDS) -> tuple[str, tuple[tuple[float, float], ...]]:
+    """(name, ((m, deg), ...)) of a set's name (:data:`THRESHOLD_SETS`) or of explicit (m, deg) pairs (named
+    after the set they equal, else "custom")."""
+    if isinstance(thresholds, str):
+        if thresholds not in THRESHOLD_SETS:
+            raise ValueError(f"unknown thresholds {thresholds!r} (known: {', '.join(THRESHOLD_SETS)})")
+        return thresholds, THRESHOLD_SETS[thresholds]
+    try:
+        values = tuple((float(t), float(r)) for t, r in thresholds)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"thresholds must be a name ({', '.join(THRESHOLD_SETS)}) or (m, deg) pairs, "
+                         f"got {thresholds!r}") from e
+    name = next((n for n, v in THRESHOLD_SETS.items() if v == values), "custom")
+    return name, values
+
+
+def thresholds_text(thresholds=DEFAULT_THRESHOLDS) -> str:
+    """E.g. "InLoc's thresholds (0.25 m, 10°) / (0.5 m, 10°) / (1 m, 10°)"."""
+    name, values = resolve_thresholds(thresholds)
+    return f"{THRESHOLD_LABELS[name]} " + " / ".join(f"({t:g} m, {r:g}°)" for t, r in values)
+
+
+def thresholds_record(thresholds=DEFAULT_THRESHOLDS) -> dict:
+    """The eval.json entry saying which thresholds scored its rows."""
+    name, values = resolve_thresholds(thresholds)
+    return {"name": name, "values": [[t, r] for t, r in values]}
 
 
 def floor_of(name: str, pattern: str = FLOOR_PATTERN) -> str | None:
@@ -27,18 +77,37 @@ def floor_of(name: str, pattern: str = FLOOR_PATTERN) -> str | None:
     return match.group(1) if match else None
 
 
-def evaluate(results: dict[str, np.ndarray], gt: dict[str, np.ndarray], thresholds=THRESHOLDS,
+def _by_basename(poses: dict[str, np.ndarray], what: str) -> dict[str, np.ndarray]:
+    """{basename: pose}: InLoc's results name queries by file name; two names of one file contradict."""
+    out, full = {}, {}
+    for name, T in poses.items():
+        key = name.split("/")[-1]
+        if key in out:
+            raise ValueError(f"{what}: {full[key]} and {name} are the same query ({key}) twice")
+        out[key], full[key] = T, name
+    return out
+
+
+def coverage(results: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> dict[str, list[str]]:
+    """Query basenames: ``missing`` (in the ground truth, not in the results: failures) and ``unscored`` (in the
+    results, not in the ground truth), both sorted."""
+    res, truth = set(_by_basename(results, "results")), set(_by_basename(gt, "ground truth"))
+    return {"missing": sorted(truth - res), "unscored": sorted(res - truth)}
+
+
+def evaluate(results: dict[str, np.ndarray], gt: dict[str, np.ndarray], thresholds=DEFAULT_THRESHOLDS,
              floor_pattern: str = FLOOR_PATTERN) -> dict:
     """Accuracy per floor and overall.
 
-    results, gt: {query basename: cam_from_world 4 x 4}.
+    results, gt: {query name or basename: cam_from_world 4 x 4}; thresholds: a name of
+    :data:`THRESHOLD_SETS` or (m, deg) pairs.
     Returns {floor or "all": {"recall": [% per threshold], "median_position_m", "median_rotation_deg",
     "failures", "num_queries"}}.
     """
-    results = {name.split("/")[-1]: T for name, T in results.items()}
+    _, thresholds = resolve_thresholds(thresholds)
+    results = _by_basename(results, "results")
     groups: dict[str, list] = {"all": []}
-    for name, T_gt in sorted(gt.items()):
-        key = name.split("/")[-1]
+    for key, T_gt in sorted(_by_basename(gt, "ground truth").items()):
         err = pose_error(results[key], T_gt) if key in results else (np.inf, np.inf)
         groups["all"].append(err)
         floor = floor_of(key, floor_pattern)
@@ -64,15 +133,17 @@ def ordered_groups(evaluations) -> list[str]:
     return sorted({g for e in evaluations for g in e}, key=lambda g: (g == "all", g))
 
 
-def markdown_table(rows: dict[str, dict], thresholds=THRESHOLDS) -> str:
-    """rows: {row name: evaluate() output} -> markdown table, one column per floor."""
+def markdown_table(rows: dict[str, dict], thresholds=DEFAULT_THRESHOLDS) -> str:
+    """rows: {row name: evaluate() output} -> markdown table, one column per floor; the header names the
+    thresholds (their set and values)."""
+    name, values = resolve_thresholds(thresholds)
     groups = ordered_groups(rows.values())
-    thr = " / ".join(f"{t:g} m, {r:g}°" for t, r in thresholds)
-    lines = ["| Method | " + " | ".join(f"{g} ({thr})" for g in groups) + " |",
+    thr = " / ".join(f"{t:g} m, {r:g}°" for t, r in values)
+    lines = [f"| Method ({THRESHOLD_LABELS[name]}) | " + " | ".join(f"{g} ({thr})" for g in groups) + " |",
              "|---|" + "---|" * len(groups)]
-    for name, res in rows.items():
+    for row, res in rows.items():
         cells = [" / ".join(f"{x:.1f}" for x in res[g]["recall"]) if g in res else "-" for g in groups]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -94,32 +165,112 @@ def to_json_row(res: dict) -> dict:
     return row
 
 
-def write_json(path: Path, name: str, res: dict) -> Path:
-    """Add or replace row ``name`` in an evaluation JSON file (other rows are kept)."""
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def check_json(data, path: Path) -> tuple[dict | None, dict[str, dict]]:
+    """(thresholds record or None, {row: row}) of an evaluation JSON's content; FormatError naming the file
+    and what is wrong where it is not :func:`write_json`'s shape."""
+    expected = '{"thresholds": {"name", "values"}, "ROW": {"DUC1": [a1, a2, a3], ..., "all": [...]}}'
+    if not isinstance(data, dict):
+        raise FormatError(f"{path}: an evaluation file holds a JSON object {expected}, not a {type(data).__name__}")
+    record = data.get(THRESHOLDS_KEY)
+    if record is not None:
+        values = record.get("values") if isinstance(record, dict) else None
+        if not (isinstance(record, dict) and isinstance(record.get("name"), str) and isinstance(values, list)
+                and values and all(isinstance(v, list) and len(v) == 2 and all(map(_is_number, v))
+                                   for v in values)):
+            raise FormatError(f"{path}: its {THRESHOLDS_KEY!r} entry must be {{\"name\": str, \"values\": "
+                              f"[[m, deg], ...]}}, got {record!r}")
+    num = len(record["values"]) if record is not None else len(THRESHOLD_SETS[LEGACY_THRESHOLDS])
+    rows = {k: v for k, v in data.items() if k != THRESHOLDS_KEY}
+    for name, row in rows.items():
+        if not isinstance(row, dict) or "all" not in row:
+            raise FormatError(f"{path}: row {name!r} must be an object {{\"DUC1\": [...], ..., \"all\": [...]}}, "
+                              f"got {json.dumps(row)[:80]}")
+        for group, recall in row.items():
+            if group == "details":
+                if not isinstance(recall, dict):
+                    raise FormatError(f"{path}: row {name!r}: 'details' must be an object, got {recall!r}")
+            elif not (isinstance(recall, list) and len(recall) == num and all(map(_is_number, recall))):
+                raise FormatError(f"{path}: row {name!r}, {group!r}: expected {num} accuracies (one per "
+                                  f"threshold), got {json.dumps(recall)[:80]}")
+    return record, rows
+
+
+def read_json(path: Path) -> tuple[dict, dict[str, dict]]:
+    """(thresholds record, {row: {"DUC1": [...], ..., "all": [...], "details": {...}}}) of an evaluation JSON;
+    a file without a record (written before it existed) was scored at :data:`LEGACY_THRESHOLDS`."""
     path = Path(path)
-    data = {}
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"evaluation file not found: {path}") from None
+    except json.JSONDecodeError as e:
+        raise FormatError(f"evaluation file {path} is not valid JSON ({e})") from e
+    record, rows = check_json(data, path)
+    return record or thresholds_record(LEGACY_THRESHOLDS), rows
+
+
+def write_json(path: Path, name: str, res: dict, thresholds=DEFAULT_THRESHOLDS) -> Path:
+    """Add or replace row ``name`` in an evaluation JSON file (other rows are kept), with its thresholds record;
+    an existing file of another shape, or scored at other thresholds, is refused (never mixed) and left as is."""
+    path = Path(path)
+    if name == THRESHOLDS_KEY:
+        raise ValueError(f"{THRESHOLDS_KEY!r} cannot be a row name: the evaluation file's record of its "
+                         "thresholds has that key")
+    record = thresholds_record(thresholds)
+    rows = {}
     if path.exists():
         try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"existing evaluation file {path} is not valid JSON ({e}); not overwriting it") from e
-    data[name] = to_json_row(res)
+            old, rows = read_json(path)
+        except FormatError as e:
+            raise FormatError(f"{e}; not overwriting it") from None
+        if rows and (old["name"], old["values"]) != (record["name"], record["values"]):
+            raise ValueError(f"{path} holds rows scored at {thresholds_text(old['values'])}, this row at "
+                             f"{thresholds_text(record['values'])}: one file never mixes the two. Evaluate "
+                             f"with thresholds {old['name']!r} (--thresholds {old['name']}), or write to "
+                             "another file (--json) or outputs folder")
+    rows[name] = to_json_row(res)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2))
+    tmp = path.with_name(f".{path.name}.tmp")  # replaced in one step: a kill never leaves half a file
+    tmp.write_text(json.dumps({THRESHOLDS_KEY: record, **rows}, indent=2))
+    os.replace(tmp, path)
     return path
 
 
-def main(results: Path, gt: Path, name: str = "Baseline", json_path: Path | None = None) -> dict:
-    """Evaluate, print the markdown table, optionally write the JSON row."""
+def main(results: Path, gt: Path, name: str = "Baseline", json_path: Path | None = None,
+         thresholds=DEFAULT_THRESHOLDS, strict: bool = False) -> dict:
+    """Evaluate, print the markdown table and the queries' coverage, optionally write the JSON row.
+
+    Ground-truth queries without a result count as failures; results of queries the ground truth lacks are
+    not scored: a warning, a ValueError with ``strict``.
+    """
     gt_poses = read_poses(gt)
     if not gt_poses:
         raise ValueError(f"ground-truth file {gt} has no poses")
-    res = evaluate(read_poses(results), gt_poses)
-    print(markdown_table({name: res}))
+    poses = read_poses(results)
+    try:
+        cover = coverage(poses, gt_poses)
+    except ValueError as e:
+        raise ValueError(f"{results} against {gt}: {e}") from None
+    unscored, missing = cover["unscored"], cover["missing"]
+    if unscored:
+        msg = (f"the ground truth {gt} lacks {len(unscored)} of the {len(poses)} queries of {results} "
+               f"({', '.join(unscored[:5])}{', ...' if len(unscored) > 5 else ''}): they are not scored")
+        if strict:
+            raise ValueError(msg + " (strict)")
+        logger.warning("%s.", msg[0].upper() + msg[1:])
+    res = evaluate(poses, gt_poses, thresholds)
+    print(markdown_table({name: res}, thresholds))
     print()
     print(details_table({name: res}))
+    print()
+    print(f"Queries: {len(gt_poses)} in the ground truth, {len(poses)} in the results; {len(missing)} without a "
+          f"result (failures), {len(unscored)} not in the ground truth (not scored).")
     if json_path is not None:
-        write_json(json_path, name, res)
+        write_json(json_path, name, res, thresholds)
         logger.info("Wrote row %r to %s.", name, json_path)
     return res
 
@@ -130,5 +281,10 @@ if __name__ == "__main__":
     parser.add_argument("--gt", type=Path, required=True)
     parser.add_argument("--name", default="Baseline", help="row name in the table and JSON")
     parser.add_argument("--json", type=Path, help="write/update this evaluation JSON file")
+    parser.add_argument("--thresholds", choices=sorted(THRESHOLD_SETS), default=DEFAULT_THRESHOLDS,
+                        help="inloc: (0.25 m, 10°) / (0.5 m, 10°) / (1 m, 10°) (default); paper: the paper's "
+                             "printed (0.25 m, 2°) / (0.5 m, 5°) / (5 m, 10°), Aachen's")
+    parser.add_argument("--strict", action="store_true",
+                        help="results of queries the ground truth lacks are an error (default: a warning)")
     args = parser.parse_args()
-    main(args.results, args.gt, args.name, args.json)
+    main(args.results, args.gt, args.name, args.json, args.thresholds, args.strict)

@@ -20,6 +20,9 @@ real view and stored for a virtual one, reprojects within the PnP's RANSAC thres
 the coarse pose for PR rows), red otherwise; views the PnP did not use (fewer than ``skip_matches``) have no
 green. The panel gives the count and the log's per-view inlier count. Without logs, or for a query that failed,
 all matches are drawn in yellow. Images are downscaled to ``panel_width`` x ``panel_height`` (letterboxed).
+With ground truth (``--gt``; by default the dataset's ``query_poses.txt`` where it exists) a localized query's
+title gives its pose error and the strictest threshold it is within, and the footer names the thresholds
+(``thresholds``: :mod:`evaluate`'s, InLoc's by default, ``paper`` for the paper's printed ones).
 
 Queries: by default the first ``num_queries`` of the pairs file (file order) that have both a real and a
 virtual view among their retrieved views; a query without one is skipped with a log message saying which.
@@ -36,10 +39,10 @@ import cv2
 import numpy as np
 import torch
 
-from . import build_virtual_db, logger, pairs_from_retrieval
+from . import build_virtual_db, evaluate, logger, pairs_from_retrieval
 from .extract_features import read_image
-from .geometry import pose_matrix, qvec_to_rotmat, reprojection_inliers
-from .io import list_h5_names, open_h5, parse_retrieval, read_matches, require_file
+from .geometry import pose_error, pose_matrix, qvec_to_rotmat, reprojection_inliers
+from .io import list_h5_names, open_h5, parse_retrieval, read_matches, read_poses, require_file
 from .localize import VIRTUAL_PREFIX, Database3D, ransac_max_error
 from .render import render
 from .teachers.global_descriptors import fit_pca_whitening
@@ -52,8 +55,9 @@ default_conf = {
     "device": "cpu",        # rendering of I_p
     "render": {},           # render conf (render.default_conf's values otherwise)
     "whiten_reg": None,     # None: pairs_from_retrieval.main's default (set it to that of an older retrieval)
+    "thresholds": evaluate.DEFAULT_THRESHOLDS,  # those the captions judge poses by (with ground truth)
 }
-TITLE_H, GAP, FOOTER_H = 44, 8, 26
+TITLE_H, GAP, FOOTER_H = 44, 8, 45
 BACKGROUND = (48, 48, 48)
 GREEN, RED, YELLOW, WHITE = (0, 200, 0), (0, 0, 230), (0, 220, 255), (255, 255, 255)
 FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -193,6 +197,14 @@ def _draw_matches(canvas, p0: np.ndarray, p1: np.ndarray, inliers: np.ndarray | 
             cv2.addWeighted(target, 0.5, canvas, 0.5, 0, dst=canvas)
 
 
+def _accuracy_caption(log: dict, T_gt: np.ndarray, thresholds) -> str:
+    """E.g. "0.12 m, 3.1 deg: within (0.25 m, 10 deg)": a logged pose's error, the strictest threshold met."""
+    dt, dr = pose_error(pose_matrix(qvec_to_rotmat(np.asarray(log["qvec"])), np.asarray(log["tvec"])), T_gt)
+    met = [(t, r) for t, r in thresholds if dt < t and dr < r]
+    t, r = met[0] if met else thresholds[-1]
+    return f"{dt:.2f} m, {dr:.1f} deg: {'within' if met else 'beyond'} ({t:g} m, {r:g} deg)"
+
+
 def select_queries(retrieval: dict[str, list[str]], queries: list[str] | None, num: int) -> list[str]:
     """The queries of the figure: the given ones, or the first num (file order) with a real and a virtual view;
     the others are skipped with a log message."""
@@ -216,12 +228,13 @@ def select_queries(retrieval: dict[str, list[str]], queries: list[str] | None, n
 def main(dataset_dir: Path | None, vdb: Path, output: Path, queries: list[str] | None = None,
          num_queries: int | None = None, pairs: Path | None = None, matches: Path | None = None,
          features: Path | None = None, global_features: Path | None = None, geometry: Path | None = None,
-         logs: Path | None = None, conf: dict | None = None, dataset=None) -> Path:
+         logs: Path | None = None, conf: dict | None = None, dataset=None, gt: Path | None = None) -> Path:
     """Write the figure of a VA row's folder ``vdb`` (``OUT/virtual/<mode>-<checkpoint>``) to output (PNG).
 
     The row's files are found in vdb unless given (pairs-query-va*.txt, matches*.h5, feats*.h5,
     global-feats*.h5, virtual-geometry.h5); logs: the localization logs (default: :func:`find_logs` in
-    vdb/../..); dataset: an InLocDataset (default: one of dataset_dir, its pose cache in vdb/../..).
+    vdb/../..); dataset: an InLocDataset (default: one of dataset_dir, its pose cache in vdb/../..); gt: the
+    ground-truth poses the captions give errors against (default: the dataset's query_poses.txt, if any).
     """
     conf = {**default_conf, **(conf or {})}
     if num_queries is not None:
@@ -249,6 +262,11 @@ def main(dataset_dir: Path | None, vdb: Path, output: Path, queries: list[str] |
         if dataset_dir is None:
             raise ValueError("figures.main needs dataset_dir or dataset")
         dataset = InLocDataset(dataset_dir, cache_dir=outputs)
+
+    if gt is None and (Path(getattr(dataset, "root", "")) / "query_poses.txt").is_file():
+        gt = Path(dataset.root) / "query_poses.txt"
+    truth = {n.split("/")[-1]: T for n, T in read_poses(gt).items()} if gt is not None else {}
+    _, thresholds = evaluate.resolve_thresholds(conf["thresholds"])
 
     retrieval = parse_retrieval(pairs)
     chosen = select_queries(retrieval, queries, int(conf["num_queries"]))
@@ -301,6 +319,8 @@ def main(dataset_dir: Path | None, vdb: Path, output: Path, queries: list[str] |
                 size_q = ff[q]["image_size"][()] if "image_size" in ff[q] else q_img.shape[1::-1]
                 status = (f"localized, {log['num_inliers']} inliers" if log and log.get("success") else
                           "not localized" if log else "no localization log")
+                if log and log.get("success") and Path(q).name in truth:
+                    status += "; " + _accuracy_caption(log, truth[Path(q).name], thresholds)
                 _text(canvas, [f"query {Path(q).name}", status], W + GAP, y0, W)
                 for col, (name, rank) in ((0, (v_name, rank_v)), (2, (r_name, rank_r))):
                     kp = ff[name]["keypoints"][()].astype(np.float64)
@@ -319,7 +339,10 @@ def main(dataset_dir: Path | None, vdb: Path, output: Path, queries: list[str] |
         db3d.close()
     legend = ("green: PnP inliers, red: other matches" if logs is not None else "yellow: all matches (no logs)") \
         + "; score: whitened cosine of the VA retrieval, #k: rank; left: virtual view I_p, right: real view"
-    _text(canvas, [legend], 0, fig_h - FOOTER_H - 2, fig_w)
+    # cv2's fonts have no degree sign
+    accuracy = (f"pose errors against {Path(gt).name}, judged at {evaluate.thresholds_text(thresholds)}"
+                if gt is not None else "no ground truth: no pose errors")
+    _text(canvas, [legend, accuracy.replace("°", " deg")], 0, fig_h - FOOTER_H - 2, fig_w)
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(output), canvas):
@@ -340,7 +363,11 @@ if __name__ == "__main__":
         parser.add_argument(f"--{name}", type=Path, help="default: found in the folder (see the module doc)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--whiten_reg", type=float, help="default: pairs_from_retrieval's (that of the retrieval)")
+    parser.add_argument("--gt", type=Path, help="ground-truth poses (default: DATASET/query_poses.txt if present)")
+    parser.add_argument("--thresholds", choices=sorted(evaluate.THRESHOLD_SETS), default=evaluate.DEFAULT_THRESHOLDS,
+                        help="the thresholds the captions judge poses by (default: InLoc's)")
     args = parser.parse_args()
     main(args.dataset, args.vdb, args.output, queries=args.query, num_queries=args.queries, pairs=args.pairs,
          matches=args.matches, features=args.features, global_features=args.global_features,
-         geometry=args.geometry, logs=args.logs, conf={"device": args.device, "whiten_reg": args.whiten_reg})
+         geometry=args.geometry, logs=args.logs, gt=args.gt,
+         conf={"device": args.device, "whiten_reg": args.whiten_reg, "thresholds": args.thresholds})

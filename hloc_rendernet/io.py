@@ -203,9 +203,9 @@ def write_poses(path: Path, poses: dict[str, np.ndarray]):
 
 
 def read_poses(path: Path) -> dict[str, np.ndarray]:
-    """Results or ground-truth file -> {name: cam_from_world 4 x 4}."""
+    """Results or ground-truth file -> {name: cam_from_world 4 x 4}; a name given twice is a FormatError."""
     path = require_file(path, "poses file")
-    poses = {}
+    poses, lines = {}, {}
     for i, line in enumerate(path.read_text().splitlines()):
         line = line.strip()
         if not line or line.startswith("#"):
@@ -213,6 +213,9 @@ def read_poses(path: Path) -> dict[str, np.ndarray]:
         parts = line.split()
         if len(parts) != 8:
             raise FormatError(f"{path}:{i + 1}: expected 'name qw qx qy qz tx ty tz', got {len(parts)} fields")
+        if parts[0] in lines:  # two poses of one query contradict each other: never let the last one win
+            raise FormatError(f"{path}:{i + 1}: {parts[0]} already has a pose on line {lines[parts[0]]}; "
+                              "a poses file holds one line per image")
         try:
             vals = np.array(parts[1:], dtype=np.float64)
         except ValueError as e:
@@ -221,13 +224,17 @@ def read_poses(path: Path) -> dict[str, np.ndarray]:
         if not np.isfinite(vals).all() or np.linalg.norm(q) < 1e-8:
             raise FormatError(f"{path}:{i + 1}: invalid quaternion or translation: {line!r}")
         poses[parts[0]] = pose_matrix(qvec_to_rotmat(q / np.linalg.norm(q)), vals[4:])
+        lines[parts[0]] = i + 1
     return poses
 
 
 def read_intrinsics(path: Path) -> dict[str, dict]:
-    """hloc's ``queries_with_intrinsics.txt``: ``name MODEL w h params...`` -> {name: camera}."""
+    """hloc's ``queries_with_intrinsics.txt``: ``name MODEL w h params...`` -> {name: camera}.
+
+    The model must be one of COLMAP's, with its number of parameters (:func:`check_camera_line`).
+    """
     path = require_file(path, "intrinsics file")
-    cameras = {}
+    cameras, lines = {}, {}
     for i, line in enumerate(path.read_text().splitlines()):
         line = line.strip()
         if not line or line.startswith("#"):
@@ -235,11 +242,10 @@ def read_intrinsics(path: Path) -> dict[str, dict]:
         parts = line.split()
         if len(parts) < 5:
             raise FormatError(f"{path}:{i + 1}: expected 'name MODEL width height params...', got {line!r}")
-        try:
-            cameras[parts[0]] = {"model": parts[1], "width": int(parts[2]), "height": int(parts[3]),
-                                 "params": [float(x) for x in parts[4:]]}
-        except ValueError as e:
-            raise FormatError(f"{path}:{i + 1}: non-numeric size or parameters: {line!r}") from e
+        if parts[0] in lines:
+            raise FormatError(f"{path}:{i + 1}: {parts[0]} already has a camera on line {lines[parts[0]]}")
+        cameras[parts[0]] = check_camera_line(parts[1:], f"{path}:{i + 1}")
+        lines[parts[0]] = i + 1
     return cameras
 
 
@@ -247,3 +253,75 @@ def write_intrinsics(path: Path, cameras: dict[str, dict]):
     lines = [" ".join([name, c["model"], str(c["width"]), str(c["height"])] + [f"{p:.10g}" for p in c["params"]])
              for name, c in cameras.items()]
     Path(path).write_text("\n".join(lines) + "\n")
+
+
+# ---------------------------------------------------------------------------------------------
+# Input checks shared by the readers
+
+
+_CAMERA_MODEL_PARAMS: dict[str, tuple[str, ...] | None] = {}
+
+
+def camera_model_params(model: str) -> tuple[str, ...] | None:
+    """Names of the parameters of a COLMAP camera model (pycolmap's own table), None for an unknown model."""
+    if model not in _CAMERA_MODEL_PARAMS:
+        import pycolmap  # lazy: most readers never need it
+        names = None
+        if model != "INVALID" and model in pycolmap.CameraModelId.__members__:
+            camera = pycolmap.Camera.create_from_model_name(0, model, 1.0, 1, 1)
+            names = tuple(p.strip() for p in camera.params_info.split(","))
+        _CAMERA_MODEL_PARAMS[model] = names
+    return _CAMERA_MODEL_PARAMS[model]
+
+
+def check_camera_line(fields: list[str], where: str) -> dict:
+    """``MODEL WIDTH HEIGHT PARAMS...`` -> camera dict, or FormatError at ``where`` (file:line).
+
+    A model COLMAP does not know, or the wrong number of parameters for it, is refused here: pycolmap would
+    raise an error naming no file, or a camera one parameter short would shift cx into cy unseen.
+    """
+    model = fields[0] if fields else ""
+    names = camera_model_params(model)
+    if names is None:
+        import pycolmap
+        known = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
+        raise FormatError(f"{where}: unknown camera model {model!r} (COLMAP's models: {', '.join(known)})")
+    try:
+        width, height = int(fields[1]), int(fields[2])
+        params = [float(x) for x in fields[3:]]
+    except (IndexError, ValueError) as e:
+        raise FormatError(f"{where}: non-numeric size or parameters: {' '.join(fields)!r}") from e
+    if len(params) != len(names):
+        raise FormatError(f"{where}: camera model {model} takes {len(names)} parameters ({', '.join(names)}), "
+                          f"got {len(params)}: {' '.join(fields[3:])!r}")
+    if width <= 0 or height <= 0:
+        raise FormatError(f"{where}: camera size must be positive, got {width} x {height}")
+    if not np.isfinite(params).all():
+        raise FormatError(f"{where}: camera parameters must be finite, got {' '.join(fields[3:])!r}")
+    return {"model": model, "width": width, "height": height, "params": params}
+
+
+def _torch_load_reason(e: BaseException) -> str:
+    """What torch says is wrong with a file, without its advice (never to load with weights_only=False)."""
+    import re
+    text = str(e)
+    if "WeightsUnpickler error:" in text:  # the reason sits after torch's long preamble
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    for advice in ("Please use `torch.serialization", "Please file an issue", "Check the documentation"):
+        text = text.split(advice, 1)[0]
+    sentences = re.split(r"(?<=\.)\s+", " ".join(text.split()))
+    text = " ".join(s for s in sentences if "weights_only" not in s).strip().rstrip(".")
+    if not text and isinstance(e, EOFError):
+        text = "the file ends early (empty or truncated)"
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+def load_torch_file(path: Path, what: str, map_location="cpu"):
+    """``torch.load(path, weights_only=True)``; an unreadable file raises FormatError naming it and what torch
+    found, without torch's advice to load it unsafely (only tensors and plain Python values are read)."""
+    import torch
+    try:
+        return torch.load(str(path), map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - pickle / zip / EOF errors of many types
+        # from None: the chained torch error would print that advice under ours
+        raise FormatError(f"{path}: not a readable {what} ({_torch_load_reason(e)})") from None

@@ -74,6 +74,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from . import logger
+from .io import load_torch_file
 from .teachers.base_model import BaseModel
 from .teachers.xfeat import sample_dense_descriptors
 
@@ -292,7 +293,7 @@ class RenderNet(BaseModel):
 
     def load_backbone(self, path):
         """Load a local torchvision-style ResNet-18 state dict into conv1 / bn1 / layer1..4 (no download)."""
-        state = torch.load(str(path), map_location="cpu", weights_only=True)
+        state = load_torch_file(path, "backbone state dict")
         state = state.get("state_dict", state) if isinstance(state, dict) else state
         own = self.state_dict()
         loaded = []
@@ -526,10 +527,7 @@ def load_checkpoint(path, expected_teachers=None, map_location="cpu") -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"RenderNet checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(str(path), map_location=map_location, weights_only=True)
-    except Exception as e:  # noqa: BLE001 - pickle / zip errors of many types
-        raise ValueError(f"{path}: not a readable RenderNet checkpoint ({type(e).__name__}: {e})") from e
+    ckpt = load_torch_file(path, "RenderNet checkpoint", map_location)  # FormatError without torch's advice
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a RenderNet checkpoint (no format {CHECKPOINT_FORMAT!r})")
     if ckpt.get("version", 0) > CHECKPOINT_VERSION:

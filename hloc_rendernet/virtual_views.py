@@ -59,12 +59,11 @@ from . import logger
 from .datasets.inloc import parse_cutout_name
 from .geometry import (SUPPORTED_MODELS, camera_center, camera_matrix, look_at_rotation, pose_matrix,
                        qvec_to_rotmat, rotmat_to_qvec)
-from .io import FormatError
+from .io import FormatError, camera_model_params
 
 VIRTUAL_PREFIX = "virtual/"
 DIRECTIONS = {"front": 0.0, "left": 90.0, "back": 180.0, "right": 270.0, "center": None}
 CONF_PATH = Path(__file__).resolve().parents[1] / "confs" / "virtual_views.yaml"
-_NUM_PARAMS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4}
 
 default_conf = {
     "distance": 2.0,                 # d (m): horizontal offset from the scan centre
@@ -246,8 +245,9 @@ def _check_camera(camera, where: str) -> dict:
         raise FormatError(f"{where}: non-numeric camera size or parameters: {camera!r}") from e
     if width <= 0 or height <= 0 or width != float(camera["width"]) or height != float(camera["height"]):
         raise FormatError(f"{where}: camera size must be positive integers, got {camera['width']} x {camera['height']}")
-    if len(params) != _NUM_PARAMS[model] or not np.isfinite(params).all() or params[0] <= 0:
-        raise FormatError(f"{where}: camera {model} needs {_NUM_PARAMS[model]} finite parameters "
+    num_params = len(camera_model_params(model))  # pycolmap's table of COLMAP's models
+    if len(params) != num_params or not np.isfinite(params).all() or params[0] <= 0:
+        raise FormatError(f"{where}: camera {model} needs {num_params} finite parameters "
                           f"(positive focal first), got {camera['params']}")
     return {"model": model, "width": width, "height": height, "params": params}
 

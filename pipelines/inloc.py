@@ -69,12 +69,14 @@ def local_conf(local: str, resize_max: int | None = None, backend: str = "own") 
 def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = DEFAULTS["local"],
         global_: str = DEFAULTS["global"], matcher: str = DEFAULTS["matcher"],
         num_retrieved: int = DEFAULTS["num_retrieved"], resize_max: int | None = None,
-        row: str = "Baseline", backend: str | None = "auto") -> dict | None:
+        row: str = "Baseline", backend: str | None = "auto", thresholds: str = evaluate.DEFAULT_THRESHOLDS,
+        strict: bool = False) -> dict | None:
     """Run the baseline; returns the evaluation (None without ground truth).
 
     resize_max: override the local features' resize (images larger than this are downscaled);
     choose it so that the queries' focal length in pixels is close to the database images'.
     backend: 'hloc', 'own' or 'auto' (None: auto), see the module docstring.
+    thresholds, strict: the evaluation's (:func:`hloc_rendernet.evaluate.main`).
     """
     dataset_dir, outputs = Path(dataset_dir), Path(outputs)
     outputs.mkdir(parents=True, exist_ok=True)
@@ -102,7 +104,8 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = D
     if gt is None:
         logger.info("No ground truth: submit %s to visuallocalization.net.", results)
         return None
-    return evaluate.main(results, gt, name=row, json_path=outputs / "eval.json")
+    return evaluate.main(results, gt, name=row, json_path=outputs / "eval.json", thresholds=thresholds,
+                         strict=strict)
 
 
 def add_arguments(parser: argparse.ArgumentParser, outputs_required: bool = True) -> argparse.ArgumentParser:
@@ -118,6 +121,11 @@ def add_arguments(parser: argparse.ArgumentParser, outputs_required: bool = True
     parser.add_argument("--resize_max", type=int, help="override the local features' resize_max")
     parser.add_argument("--backend", choices=hloc_plugin.BACKENDS,
                         help="hloc's own steps, ours, or auto (default): hloc where it is importable")
+    parser.add_argument("--thresholds", choices=sorted(evaluate.THRESHOLD_SETS), default=evaluate.DEFAULT_THRESHOLDS,
+                        help="inloc: InLoc's (0.25 m, 10°) / (0.5 m, 10°) / (1 m, 10°) (default); paper: the "
+                             "paper's printed (0.25 m, 2°) / (0.5 m, 5°) / (5 m, 10°), Aachen's")
+    parser.add_argument("--strict", action="store_true",
+                        help="results of queries the ground truth lacks are an error (default: a warning)")
     return parser
 
 
@@ -127,4 +135,4 @@ if __name__ == "__main__":
     parser.add_argument("--gt", type=Path, help="ground-truth poses (default: DATASET/query_poses.txt if present)")
     args = add_arguments(parser).parse_args()
     run(args.dataset, args.outputs, args.gt, args.local, args.global_, args.matcher, args.num_retrieved,
-        args.resize_max, backend=args.backend)
+        args.resize_max, backend=args.backend, thresholds=args.thresholds, strict=args.strict)

@@ -182,15 +182,18 @@ def results_name(files: dict, row: str) -> str:
 
 
 def run_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, checkpoints: dict, gt: Path | None,
-            refine_conf: dict | None = None, build_conf: dict | None = None, virtual_conf: dict | None = None):
-    """One row of :data:`ROWS` other than the stock Baseline; returns its evaluation (None without ground truth)."""
+            refine_conf: dict | None = None, build_conf: dict | None = None, virtual_conf: dict | None = None,
+            thresholds: str = evaluate.DEFAULT_THRESHOLDS, strict: bool = False):
+    """One row of :data:`ROWS` other than the stock Baseline; returns its evaluation (None without ground truth;
+    thresholds, strict: the evaluation's)."""
     results = localize_row(dataset, files, outputs, row, checkpoints, outputs / results_name(files, row),
                            fallback=gt is None, refine_conf=refine_conf, build_conf=build_conf,
                            virtual_conf=virtual_conf)
     if gt is None:
         logger.info("%s: no ground truth; submit %s to visuallocalization.net.", row, results)
         return None
-    return evaluate.main(results, gt, name=row, json_path=outputs / "eval.json")
+    return evaluate.main(results, gt, name=row, json_path=outputs / "eval.json", thresholds=thresholds,
+                         strict=strict)
 
 
 def train_conf(dataset_dir: Path, global_model: Path, overrides: dict | None = None, base: Path = TRAIN_CONF) -> dict:
@@ -246,10 +249,12 @@ def _best(stage_dir: Path) -> Path:
 
 def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROWS), checkpoints: dict | None = None,
         train_overrides: dict | None = None, refine_conf: dict | None = None, build_conf: dict | None = None,
-        virtual_conf: dict | None = None, **inloc_kwargs) -> dict:
+        virtual_conf: dict | None = None, thresholds: str = evaluate.DEFAULT_THRESHOLDS, strict: bool = False,
+        **inloc_kwargs) -> dict:
     """The rows of the ablation table on one dataset; prints and returns {row: evaluation}.
 
     checkpoints: {"pretrain" | "finetune" | "render_image": path}; the missing ones the rows need are trained.
+    thresholds, strict: the evaluation's (:func:`hloc_rendernet.evaluate.main`), the table's and Fig. 4's.
     inloc_kwargs: local, global_, matcher, num_retrieved, resize_max, backend (as pipelines.inloc.run).
     """
     dataset_dir, outputs = Path(dataset_dir), Path(outputs)
@@ -260,7 +265,8 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
     backend = inloc_kwargs.pop("backend", None)  # the baseline's steps; VA / PR use ours on the same files
     results = {}
     if "Baseline" in rows:
-        results["Baseline"] = inloc.run(dataset_dir, outputs, gt, row="Baseline", backend=backend, **inloc_kwargs)
+        results["Baseline"] = inloc.run(dataset_dir, outputs, gt, row="Baseline", backend=backend,
+                                        thresholds=thresholds, strict=strict, **inloc_kwargs)
     dataset = InLocDataset(dataset_dir, cache_dir=outputs)
     files = database_files(dataset, outputs, **{k: v for k, v in inloc_kwargs.items() if v is not None})
     need = {ROWS[r]["checkpoint"] for r in rows if ROWS[r] is not None and ROWS[r]["checkpoint"] is not None}
@@ -272,15 +278,16 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
     for row in rows:
         if ROWS[row] is not None:
             results[row] = run_row(dataset, files, outputs, row, checkpoints, gt, refine_conf, build_conf,
-                                   virtual_conf)
+                                   virtual_conf, thresholds, strict)
     if gt is not None:
-        table = evaluate.markdown_table({r: v for r, v in results.items() if v is not None})
+        table = evaluate.markdown_table({r: v for r, v in results.items() if v is not None}, thresholds)
         (outputs / "ablation.md").write_text(table + "\n")
         print(table)
     if {"VA (RenderNet)", "VA + PR (full RenderNet)"} & set(rows):  # Fig. 4 of the paper, from the VA row's folder
         from hloc_rendernet import figures
         try:
-            figures.main(dataset_dir, row_dir(outputs, "VA (RenderNet)"), outputs / "fig4.png", dataset=dataset)
+            figures.main(dataset_dir, row_dir(outputs, "VA (RenderNet)"), outputs / "fig4.png", dataset=dataset,
+                         gt=gt, conf={"thresholds": thresholds})
         except Exception as e:  # a by-product: never lose the table for it
             logger.warning("Fig. 4 not written (%s: %s).", type(e).__name__, e)
     return results
@@ -304,4 +311,4 @@ if __name__ == "__main__":
     run(args.dataset, args.outputs, args.gt, rows, ckpts,
         virtual_conf=vv.load_conf(args.virtual_conf) if args.virtual_conf else None,
         local=args.local, global_=args.global_, matcher=args.matcher, num_retrieved=args.num_retrieved,
-        resize_max=args.resize_max, backend=args.backend)
+        resize_max=args.resize_max, backend=args.backend, thresholds=args.thresholds, strict=args.strict)

@@ -69,4 +69,5 @@ if __name__ == "__main__":
     rows = tuple(args.rows) if args.rows else tuple(rendernet.ROWS) if args.ablation else \
         ("Baseline",) if args.baseline_only else rendernet.DEMO_ROWS
     run(args.preset, args.seed, args.outputs, args.data, rows, local=args.local, global_=args.global_,
-        matcher=args.matcher, num_retrieved=args.num_retrieved, resize_max=args.resize_max, backend=args.backend)
+        matcher=args.matcher, num_retrieved=args.num_retrieved, resize_max=args.resize_max, backend=args.backend,
+        thresholds=args.thresholds, strict=args.strict)

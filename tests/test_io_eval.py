@@ -79,18 +79,24 @@ def test_evaluate_counts_missing_as_failures(tmp_path):
     est = {"DUC1_IMG_0001.JPG": pose_matrix(R, [0.1, 0, 0]),  # 10 cm
            "DUC1_IMG_0002.JPG": pose_matrix(R, [1.4, 0, 0]),  # 40 cm
            "DUC2_IMG_0001.JPG": pose_matrix(R, [3, 1, 0])}  # 3 m; DUC2_IMG_0002 missing
-    res = evaluate.evaluate(est, gt)
+    res = evaluate.evaluate(est, gt, thresholds="paper")  # (0.25 m, 2°) / (0.5 m, 5°) / (5 m, 10°)
     assert res["DUC1"]["recall"] == [50.0, 100.0, 100.0]
     assert res["DUC2"]["recall"] == [0.0, 0.0, 50.0]
     assert res["all"]["recall"] == [25.0, 50.0, 75.0]
     assert res["DUC2"]["failures"] == 1
-    out = evaluate.write_json(tmp_path / "eval.json", "Baseline", res)
+    out = evaluate.write_json(tmp_path / "eval.json", "Baseline", res, thresholds="paper")
     data = json.loads(out.read_text())
     assert data["Baseline"]["DUC1"] == [50.0, 100.0, 100.0] and data["Baseline"]["all"] == [25.0, 50.0, 75.0]
-    evaluate.write_json(out, "VA", res)
-    assert set(json.loads(out.read_text())) == {"Baseline", "VA"}
-    table = evaluate.markdown_table({"Baseline": res})
+    assert data["thresholds"] == {"name": "paper", "values": [[0.25, 2.0], [0.5, 5.0], [5.0, 10.0]]}
+    evaluate.write_json(out, "VA", res, thresholds="paper")
+    assert set(json.loads(out.read_text())) == {"thresholds", "Baseline", "VA"}
+    table = evaluate.markdown_table({"Baseline": res}, thresholds="paper")
     assert "| Baseline | 50.0 / 100.0 / 100.0 | 0.0 / 0.0 / 50.0 | 25.0 / 50.0 / 75.0 |" in table
+    assert "(the paper's (Aachen's) thresholds)" in table and "DUC1 (0.25 m, 2° / 0.5 m, 5° / 5 m, 10°)" in table
+    # InLoc's (0.25 m, 10°) / (0.5 m, 10°) / (1 m, 10°), the default: the 3 m pose is beyond them all
+    res = evaluate.evaluate(est, gt)
+    assert res["DUC2"]["recall"] == [0.0, 0.0, 0.0] and res["all"]["recall"] == [25.0, 50.0, 50.0]
+    assert "DUC1 (0.25 m, 10° / 0.5 m, 10° / 1 m, 10°)" in evaluate.markdown_table({"Baseline": res})
 
 
 def test_interpolate_xyz_bilinear_then_nearest():

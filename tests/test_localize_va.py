@@ -186,6 +186,7 @@ def test_ablation_writes_every_row(tmp_path):
     res = pipeline.run(ds_dir, out, rows=tuple(pipeline.ROWS), checkpoints=ckpts, virtual_conf=few, **kw)
     assert list(res) == list(pipeline.ROWS)
     data = json.loads((out / "eval.json").read_text())
+    assert data.pop("thresholds")["name"] == "inloc"  # InLoc's metric by default
     assert set(data) == set(pipeline.ROWS) >= {
         "Baseline", "VA (RenderImageNet)", "VA (RenderNet)", "VA + PR (full RenderNet)",
         "VA (RenderNet w/o local)", "VA (RenderNet w/o finetune)"} == set(pipeline.PAPER_ROWS)

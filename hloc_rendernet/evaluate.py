@@ -83,15 +83,17 @@ def _by_basename(poses: dict[str, np.ndarray], what: str) -> dict[str, np.ndarra
     for name, T in poses.items():
         key = name.split("/")[-1]
         if key in out:
-            raise ValueError(f"{what}: {full[key]} and {name} are the same query ({key}) twice")
+            raise ValueError(f"{what}: {full[key]} and {name} are the same query twice (queries are matched by "
+                             "file name)")
         out[key], full[key] = T, name
     return out
 
 
-def coverage(results: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> dict[str, list[str]]:
+def coverage(results: dict[str, np.ndarray], gt: dict[str, np.ndarray], results_what: str = "results",
+             gt_what: str = "ground truth") -> dict[str, list[str]]:
     """Query basenames: ``missing`` (in the ground truth, not in the results: failures) and ``unscored`` (in the
-    results, not in the ground truth), both sorted."""
-    res, truth = set(_by_basename(results, "results")), set(_by_basename(gt, "ground truth"))
+    results, not in the ground truth), both sorted; *_what: the inputs' names in errors."""
+    res, truth = set(_by_basename(results, results_what)), set(_by_basename(gt, gt_what))
     return {"missing": sorted(truth - res), "unscored": sorted(res - truth)}
 
 
@@ -251,10 +253,7 @@ def main(results: Path, gt: Path, name: str = "Baseline", json_path: Path | None
     if not gt_poses:
         raise ValueError(f"ground-truth file {gt} has no poses")
     poses = read_poses(results)
-    try:
-        cover = coverage(poses, gt_poses)
-    except ValueError as e:
-        raise ValueError(f"{results} against {gt}: {e}") from None
+    cover = coverage(poses, gt_poses, str(results), str(gt))
     unscored, missing = cover["unscored"], cover["missing"]
     if unscored:
         msg = (f"the ground truth {gt} lacks {len(unscored)} of the {len(poses)} queries of {results} "

@@ -298,6 +298,8 @@ def check_camera_line(fields: list[str], where: str) -> dict:
         raise FormatError(f"{where}: camera size must be positive, got {width} x {height}")
     if not np.isfinite(params).all():
         raise FormatError(f"{where}: camera parameters must be finite, got {' '.join(fields[3:])!r}")
+    if names[0] in ("f", "fx") and params[0] <= 0:
+        raise FormatError(f"{where}: the focal length must be positive, got {params[0]:g}")
     return {"model": model, "width": width, "height": height, "params": params}
 
 

@@ -87,7 +87,8 @@ def test_a_query_twice_in_a_results_file_is_an_error_naming_both_lines(tmp_path)
         evaluate.main(tmp_path / "results.txt", tmp_path / "gt.txt")
     # the same query by its full name and by its file name (InLoc's results use the latter) contradicts too
     (tmp_path / "both.txt").write_text(lines[0] + "\n" + lines[0].split("/")[-1] + "\n")
-    with pytest.raises(ValueError, match=r"both.txt: query/iphone7/DUC1_IMG_0001.JPG and DUC1_IMG_0001.JPG are the same query twice"):
+    with pytest.raises(ValueError, match=r"both.txt: query/iphone7/DUC1_IMG_0001.JPG and DUC1_IMG_0001.JPG are "
+                                         r"the same query twice"):
         evaluate.main(tmp_path / "both.txt", tmp_path / "gt.txt")
 
 
@@ -136,6 +137,7 @@ def test_every_colmap_model_is_read_with_pycolmaps_parameter_count(tmp_path):
         pycolmap.Camera(model=model, width=640, height=480, params=cam["params"])  # what localize builds
     for bad, what in (("q.JPG PINHOLE 640 0 1 1 2 2", "size must be positive"),
                       ("q.JPG PINHOLE 640 480 1 nan 2 2", "must be finite"),
+                      ("q.JPG SIMPLE_PINHOLE 640 480 -500 320 240", "focal length must be positive"),
                       ("q.JPG PINHOLE 640.5 480 1 1 2 2", "non-numeric"),
                       ("q.JPG PINHOLE 640 480 1 1 2 2\nq.JPG PINHOLE 640 480 1 1 2 2", "txt:2: q.JPG already has")):
         path.write_text(bad + "\n")

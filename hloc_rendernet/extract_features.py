@@ -23,8 +23,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import logger
-from .io import FormatError, clean_partial, list_h5_names, open_h5, write_group
+from . import logger, provenance
+from .io import FormatError, atomic_h5, list_h5_names, write_group
 from .teachers import get_model
 
 confs = {
@@ -166,11 +166,21 @@ def half(pred: dict) -> dict:
     return {k: v.astype(np.float16) if v.dtype == np.float32 else v for k, v in pred.items()}
 
 
+def record(conf: dict, image_dir: Path, as_half: bool = True) -> dict:
+    """The provenance record of a features file: the conf (and as_half) and the images' root (one group per name:
+    names are added to a file of the same record, see :mod:`provenance`)."""
+    return provenance.make_record("extract_features", {**conf, "as_half": as_half},
+                                  {"images": provenance.root_identity(image_dir)})
+
+
 @torch.no_grad()
 def main(conf: dict, image_dir: Path, export_dir: Path | None = None, as_half: bool = True,
          image_list=None, feature_path: Path | None = None, overwrite: bool = False) -> Path:
     """Extract features of the images in image_dir (or those of image_list) into feature_path
-    (default ``export_dir / (conf['output'] + '.h5')``); names already there are skipped unless overwrite."""
+    (default ``export_dir / (conf['output'] + '.h5')``). An existing file of the same provenance record
+    (:func:`record`) is completed (names already there skipped); one of another record is refused
+    (:class:`provenance.ProvenanceError`) unless overwrite, which replaces it; a file without our record is
+    never touched."""
     logger.info(f"Extracting local features with configuration:\n{pprint.pformat(conf)}")
     image_dir = Path(image_dir)
     preprocessing = {**DEFAULT_PREPROCESSING, **conf.get("preprocessing", {})}
@@ -181,12 +191,10 @@ def main(conf: dict, image_dir: Path, export_dir: Path | None = None, as_half: b
         feature_path = Path(export_dir, conf["output"] + ".h5")
     feature_path = Path(feature_path)
     feature_path.parent.mkdir(parents=True, exist_ok=True)
-    if feature_path.exists():
-        with open_h5(feature_path, "a", what="features file") as fd:
-            clean_partial(fd)
-        if not overwrite:
-            skip = set(list_h5_names(feature_path))
-            names = [n for n in names if n not in skip]
+    rec = record(conf, image_dir, as_half)
+    if provenance.prepare(feature_path, rec, overwrite, "features file") == "reuse":
+        skip = set(list_h5_names(feature_path))  # item-level skipping: only under a matching record
+        names = [n for n in names if n not in skip]
     if not names:
         logger.info("Skipping the extraction: every image is already in %s.", feature_path)
         return feature_path
@@ -196,15 +204,16 @@ def main(conf: dict, image_dir: Path, export_dir: Path | None = None, as_half: b
     noise = getattr(model, "detection_noise", 1)
 
     loader = prefetch(lambda n: load_image(image_dir / n, preprocessing), names)
-    for name, data in zip(names, tqdm(loader, total=len(names))):
-        image = torch.from_numpy(data["image"])[None].to(device)
-        pred = {k: v[0].cpu().numpy() for k, v in model({"image": image}).items()}
-        pred, scale = to_original(pred, image.shape, data["original_size"])
-        pred["image_size"] = data["original_size"]
-        if as_half:
-            pred = half(pred)
-        with open_h5(feature_path, "a", what="features file") as fd:
-            write_features(fd, name, pred, noise * scale if "keypoints" in pred else None)
+    with atomic_h5(feature_path, rec, "features file") as out:  # crash-safe: see io.atomic_h5
+        for name, data in zip(names, tqdm(loader, total=len(names))):
+            image = torch.from_numpy(data["image"])[None].to(device)
+            pred = {k: v[0].cpu().numpy() for k, v in model({"image": image}).items()}
+            pred, scale = to_original(pred, image.shape, data["original_size"])
+            pred["image_size"] = data["original_size"]
+            if as_half:
+                pred = half(pred)
+            write_features(out.fd, name, pred, noise * scale if "keypoints" in pred else None)
+            out.tick()
     logger.info("Finished exporting features to %s.", feature_path)
     return feature_path
 

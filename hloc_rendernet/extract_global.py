@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import extract_features, logger
-from .io import clean_partial, list_h5_names, open_h5, write_group
+from . import extract_features, logger, provenance
+from .io import atomic_h5, list_h5_names, open_h5, write_group
 from .teachers import get_model
 from .teachers.global_descriptors import GlobalModel
 
@@ -126,15 +126,35 @@ def names_tag(names: list[str]) -> str:
     return hashlib.sha1("\n".join(sorted(names)).encode()).hexdigest()[:16] + f"-{len(names)}"
 
 
+def model_record(conf: dict, image_dir: Path, db_names: list[str], local_features: Path | None) -> dict:
+    """The provenance record of a fitted global model (.npz, sidecar): the conf, the database it was fitted on
+    (root and names) and the local features it read (their record)."""
+    return provenance.make_record("fit_global", conf, {
+        "db": provenance.dataset_identity(image_dir, db_names),
+        "local_features": provenance.file_identity(local_features)})
+
+
+def record(conf: dict, image_dir: Path, model_path: Path, local_features: Path | None, as_half: bool = True) -> dict:
+    """The provenance record of a global-feats.h5: conf, the images' root, the fitted model's and the local
+    features' identities (one group per name: names are added under the same record)."""
+    return provenance.make_record("extract_global", {**conf, "as_half": as_half}, {
+        "images": provenance.root_identity(image_dir), "model": provenance.file_identity(model_path),
+        "local_features": provenance.file_identity(local_features)})
+
+
 def load_or_fit(conf: dict, model_path: Path, db_inputs: Sequence, overwrite: bool = False, fitted_on: str = "",
-                ) -> tuple[GlobalModel, dict[int, np.ndarray], bool]:
+                record: dict | None = None) -> tuple[GlobalModel, dict[int, np.ndarray], bool]:
     """The fitted model at model_path, or one fitted on db_inputs and saved there.
 
-    A stored model must have the same conf and ``fitted_on`` tag (if both are set), else ValueError.
+    record: its provenance record (:func:`model_record`): a stored model of another record is refused
+    (:class:`provenance.ProvenanceError`) unless overwrite, which refits it; one without a record is never replaced.
+    A stored model must also have the same conf and ``fitted_on`` tag (if both are set), else ValueError.
     Returns the model, the raw database descriptors computed while fitting (by index), and whether it was refitted.
     """
     model = GlobalModel(conf["model"])
     model.fitted_on = fitted_on
+    if record is not None and provenance.prepare(model_path, record, overwrite, "fitted global model") == "new":
+        overwrite = True  # absent, or ours and replaced
     if model_path.exists() and not overwrite:
         loaded = GlobalModel.load(model_path)
         if loaded.conf != model.conf:
@@ -151,6 +171,8 @@ def load_or_fit(conf: dict, model_path: Path, db_inputs: Sequence, overwrite: bo
     raw = {i: model.aggregate(x) for i, x in enumerate(tqdm(db_inputs, desc="database"))}
     model.fit_whitening(np.stack([raw[i] for i in range(len(db_inputs))]))
     model.save(model_path)
+    if record is not None:
+        provenance.write_record(model_path, record)
     logger.info("Saved the fitted model to %s.", model_path)
     return model, raw, True
 
@@ -161,8 +183,9 @@ def main(conf: dict, image_dir: Path, export_dir: Path | None = None, db_list=No
     """Fit (or load) the global model on db_list, then write global descriptors of db_list + query_list.
 
     global_path defaults to ``export_dir / (conf['output'] + '.h5')``, model_path to
-    ``<global_path stem>-model.npz`` beside it. Names already in global_path are skipped unless
-    overwrite (which also refits the model) or the model had to be fitted anew.
+    ``<global_path stem>-model.npz`` beside it. Both carry a provenance record (:func:`model_record`,
+    :func:`record`): under a matching one, names already in global_path are skipped (all recomputed if the model
+    had to be fitted anew); another record is refused unless overwrite, which refits / rewrites.
     """
     logger.info(f"Extracting global descriptors with configuration:\n{pprint.pformat(conf)}")
     if db_list is None:
@@ -179,28 +202,31 @@ def main(conf: dict, image_dir: Path, export_dir: Path | None = None, db_list=No
     global_path = Path(global_path)
     model_path = Path(model_path) if model_path is not None else global_path.with_name(global_path.stem + "-model.npz")
     global_path.parent.mkdir(parents=True, exist_ok=True)
-    if global_path.exists():
-        with open_h5(global_path, "a", what="global features file") as fd:
-            clean_partial(fd)
+    if global_path.exists():  # refuse a file not ours before any work
+        provenance.check_owned(global_path, "extract_global", "global features file")
 
     inputs = _inputs(conf, image_dir, export_dir, names, local_features)
+    used_features = inputs.path if isinstance(inputs, H5Inputs) else None
     model, raw, refitted = load_or_fit(conf, model_path, _FirstN(inputs, len(db_names)), overwrite,
-                                       names_tag(db_names))
+                                       names_tag(db_names), model_record(conf, image_dir, db_names, used_features))
+    rec = record(conf, image_dir, model_path, used_features, as_half)
     todo = range(len(names))
-    if global_path.exists() and not (overwrite or refitted):
-        done = set(list_h5_names(global_path))
-        todo = [i for i in todo if names[i] not in done]
-    elif global_path.exists() and refitted and not overwrite:
-        logger.info("The model was fitted anew: recomputing every descriptor in %s.", global_path)
+    if provenance.prepare(global_path, rec, overwrite, "global features file") == "reuse":
+        if refitted:  # same record, yet refitted (the model file was deleted): its descriptors may differ
+            logger.info("The model was fitted anew: recomputing every descriptor in %s.", global_path)
+        else:
+            done = set(list_h5_names(global_path))
+            todo = [i for i in todo if names[i] not in done]
     if not todo:
         logger.info("Skipping: every name is already in %s.", global_path)
         return global_path
 
-    for i in tqdm(todo, desc="global"):
-        r = raw[i] if i in raw else model.aggregate(inputs[i])
-        desc = model.transform(r[None])[0]
-        with open_h5(global_path, "a", what="global features file") as fd:
-            write_group(fd, names[i], {"global_descriptor": desc.astype(np.float16) if as_half else desc})
+    with atomic_h5(global_path, rec, "global features file") as out:  # crash-safe: see io.atomic_h5
+        for i in tqdm(todo, desc="global"):
+            r = raw[i] if i in raw else model.aggregate(inputs[i])
+            desc = model.transform(r[None])[0]
+            write_group(out.fd, names[i], {"global_descriptor": desc.astype(np.float16) if as_half else desc})
+            out.tick()
     logger.info("Finished exporting %d global descriptors (dim %d) to %s.", len(todo), model.dim, global_path)
     return global_path
 

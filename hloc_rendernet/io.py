@@ -7,6 +7,9 @@ so an interrupted run never leaves a half-written group behind.
 
 from __future__ import annotations
 
+import os
+import shutil
+import time
 import uuid
 from pathlib import Path
 
@@ -247,3 +250,99 @@ def write_intrinsics(path: Path, cameras: dict[str, dict]):
     lines = [" ".join([name, c["model"], str(c["width"]), str(c["height"])] + [f"{p:.10g}" for p in c["params"]])
              for name, c in cameras.items()]
     Path(path).write_text("\n".join(lines) + "\n")
+
+
+# ------------------------------------------------------------------------------------------- crash-safe writes
+
+H5_PARTIAL_SUFFIX = ".partial"
+# seconds between checkpoints of an atomic_h5 write (0: after every group; the kill test uses it)
+H5_CHECKPOINT_S = float(os.environ.get("HLOC_RENDERNET_H5_CHECKPOINT_S", "60"))
+
+
+class atomic_h5:  # noqa: N801 - a context manager, used as a function
+    """Write an HDF5 file so that a SIGKILL at any moment leaves ``path`` absent or a complete, closed file.
+
+        with atomic_h5(path, record) as out:
+            for ...:
+                write_group(out.fd, name, data)
+                out.tick()          # checkpoint when H5_CHECKPOINT_S have passed
+
+    Writes go to ``<path>.partial`` (a copy of ``path``, or a new file); :meth:`checkpoint` closes it,
+    ``os.replace``-s it onto ``path`` (atomic) and reopens a fresh copy; the exit does the same once more. ``path``
+    itself is never open for writing, so HDF5's "file is already open for write" status flag (superblock v3,
+    ``libver='latest'``) can never be left set on it by a kill: at worst the partial is, and a stale
+    ``<path>.partial`` (the suffix is reserved for this writer; checked not to be open in a live process) is
+    removed on start. Groups stay atomic inside the file (:func:`write_group`), so a checkpoint holds only
+    complete groups. On a Python exception the partial is closed and committed too (its groups are complete), so an
+    interrupted run resumes from where it stopped; if it cannot be closed cleanly it is dropped and ``path`` keeps
+    its last checkpoint.
+
+    record: the provenance record set as the root attribute (so the partial is recognisably ours).
+    Cost: one copy of the file at start and at each checkpoint (never when nothing is written: callers open it
+    only with work to do), and twice its size on disk meanwhile. For an InLoc-scale features.h5 (a few GB,
+    ~1-3 s per GB to copy on an SSD) checkpoints every 60 s keep the copies to a few percent of the run.
+    A kill loses at most the groups written since the last checkpoint. Not covered: power loss (no fsync).
+    """
+
+    def __init__(self, path: Path, record: dict | None = None, what: str = "HDF5 file",
+                 interval_s: float | None = None):
+        self.path, self.record, self.what = Path(path), record, what
+        self.partial = self.path.with_name(self.path.name + H5_PARTIAL_SUFFIX)
+        self.interval_s = H5_CHECKPOINT_S if interval_s is None else interval_s
+        self.fd = None
+
+    def _remove_stale(self):
+        if not self.partial.exists():
+            return
+        try:  # a live writer holds HDF5's lock on it
+            h5py.File(str(self.partial), "r").close()
+        except OSError as e:
+            if "unable to lock file" in str(e):
+                raise OSError(f"{self.what} {self.path} is being written by another process ({self.partial} is "
+                              "locked); run one job per output folder at a time") from e
+        self.partial.unlink()  # left by a killed run: path holds its last checkpoint
+
+    def _open(self):
+        if self.path.exists():
+            shutil.copyfile(self.path, self.partial)
+        # the default (earliest) format: a killed writer of an earliest-format file leaves no status flag set
+        self.fd = h5py.File(str(self.partial), "a")
+        clean_partial(self.fd)
+        if self.record is not None:
+            from .provenance import write_record
+            write_record(self.path, self.record, fd=self.fd)
+        self.fd.flush()
+        self._last = time.monotonic()
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._remove_stale()
+        self._open()
+        return self
+
+    def _commit(self):
+        self.fd.close()
+        self.fd = None
+        os.replace(self.partial, self.path)
+
+    def checkpoint(self):
+        """Make what is written so far ``path``'s content, then continue on a fresh copy."""
+        self._commit()
+        self._open()
+
+    def tick(self):
+        """Checkpoint if the interval has passed since the last one."""
+        if time.monotonic() - self._last >= self.interval_s:
+            self.checkpoint()
+
+    def __exit__(self, exc_type, exc, tb):
+        if self.fd is None:
+            return False
+        try:
+            self._commit()
+        except BaseException:
+            if self.partial.exists():
+                self.partial.unlink()
+            if exc_type is None:
+                raise
+        return False

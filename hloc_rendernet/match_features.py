@@ -1,8 +1,9 @@
 """Match local features of image pairs into an hloc matches.h5 (hloc's ``match_features``).
 
 One group per ``names_to_pair(q, r)`` with ``matches0`` (N_q,) int16 (-1 = unmatched) and
-``matching_scores0`` (N_q,) float16. A pair already stored in either order is skipped unless
-overwrite, and a pair listed in both orders is matched once.
+``matching_scores0`` (N_q,) float16. The file's provenance record (:func:`record`) names the conf and the
+features; under a matching one, a pair already stored in either order is skipped, and a pair listed in both
+orders is matched once; a file of other features or conf is refused unless overwrite, which replaces it.
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import logger
-from .io import clean_partial, find_pair, names_to_pair, names_to_pair_old, open_h5, parse_pairs, write_group
+from . import logger, provenance
+from .io import atomic_h5, find_pair, names_to_pair, names_to_pair_old, open_h5, parse_pairs, write_group
 from .teachers import get_model
 
 confs = {
@@ -70,6 +71,34 @@ def check_names(pairs, path_q: Path, path_r: Path):
             raise KeyError(f"Image {lacking[0]!r} has no keypoints or descriptors in features file {path}")
 
 
+def record(conf: dict, feature_path_q: Path, feature_path_ref: Path) -> dict:
+    """The provenance record of a matches file: the conf and the identities of the features it matched. The pairs
+    are not in it: a pair's matches depend on its two groups only, so pairs of several pairs files may share a
+    file (localize checks that every pair it reads is there)."""
+    same_file = Path(feature_path_q).resolve() == Path(feature_path_ref).resolve()
+    return provenance.make_record("match_features", conf, {
+        "features": provenance.file_identity(feature_path_q),
+        "features_ref": None if same_file else provenance.file_identity(feature_path_ref)})
+
+
+def made_from(match_record: dict, feature_path_q: Path, feature_path_ref: Path | None = None) -> str | None:
+    """None if the matches of ``match_record`` were made from these features files (their present record, or one
+    they had before build_virtual_db added to them: :func:`provenance.ancestors`), else what differs."""
+    feature_path_ref = feature_path_q if feature_path_ref is None else feature_path_ref
+    same_file = Path(feature_path_q).resolve() == Path(feature_path_ref).resolve()
+    for key, path in (("features", feature_path_q), ("features_ref", None if same_file else feature_path_ref)):
+        made = (match_record.get("inputs") or {}).get(key)
+        if path is None:
+            if made is not None:
+                return f"{key}: made with a separate reference features file, given one file"
+            continue
+        rec = provenance.read_record(path)
+        known = provenance.ancestors(rec) if rec is not None else [provenance.file_identity(path)]
+        if made not in known:
+            return f"{key}: made from {made}, {path} is {known[-1]}"
+    return None
+
+
 def _read(fd: h5py.File, name: str, i: int) -> dict:
     grp = fd[name]
     data = {f"{k}{i}": torch.from_numpy(grp[k][()].astype(np.float32))[None] for k in FEATURE_KEYS if k in grp}
@@ -89,29 +118,36 @@ def match_from_paths(conf: dict, pairs_path: Path, match_path: Path, feature_pat
     check_names(pairs, Path(feature_path_q), Path(feature_path_ref))
     match_path = Path(match_path)
     match_path.parent.mkdir(parents=True, exist_ok=True)
+    rec = record(conf, feature_path_q, feature_path_ref)
     if match_path.exists():
-        with open_h5(match_path, "a", what="matches file") as fd:
-            clean_partial(fd)
-    pairs = unique_new_pairs(pairs, None if overwrite else match_path)
+        old = provenance.check_owned(match_path, "match_features", "matches file")
+        if old.get("conf_hash") == rec["conf_hash"] and made_from(old, feature_path_q, feature_path_ref) is None:
+            state = "reuse"  # the same, or made before build_virtual_db added to the features: re-recorded below
+        else:
+            state = provenance.prepare(match_path, rec, overwrite, "matches file")
+    else:
+        state = "new"
+    pairs = unique_new_pairs(pairs, match_path if state == "reuse" else None)
     if not pairs:
         logger.info("Skipping the matching: every pair is already in %s.", match_path)
         return match_path
 
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model = get_model(conf["model"]["name"])(conf["model"]).eval().to(device)
-    with open_h5(feature_path_q, what="features file") as fq, open_h5(feature_path_ref, what="features file") as fr:
+    with open_h5(feature_path_q, what="features file") as fq, open_h5(feature_path_ref, what="features file") as fr, \
+            atomic_h5(match_path, rec, "matches file") as dst:  # crash-safe: see io.atomic_h5
         for q, r in tqdm(pairs, smoothing=0.1):
             data = {k: v.to(device) for k, v in {**_read(fq, q, 0), **_read(fr, r, 1)}.items()}
             pred = model(data)
             out = {"matches0": pred["matches0"][0].cpu().short().numpy()}
             if "matching_scores0" in pred:
                 out["matching_scores0"] = pred["matching_scores0"][0].cpu().half().numpy()
-            with open_h5(match_path, "a", what="matches file") as fd:
-                if overwrite:  # a copy stored the other way round or under the old key would shadow it
-                    for key in (names_to_pair(r, q), names_to_pair_old(q, r), names_to_pair_old(r, q)):
-                        if key in fd and key != names_to_pair(q, r):
-                            del fd[key]
-                write_group(fd, names_to_pair(q, r), out)
+            fd = dst.fd
+            for key in (names_to_pair(r, q), names_to_pair_old(q, r), names_to_pair_old(r, q)):
+                if key in fd and key != names_to_pair(q, r):  # a stale copy in another order would shadow it
+                    del fd[key]
+            write_group(fd, names_to_pair(q, r), out)
+            dst.tick()
     logger.info("Finished exporting matches to %s.", match_path)
     return match_path
 

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import logger
+from . import logger, provenance
 from .extract_features import parse_image_list
-from .io import list_h5_names, open_h5, write_pairs
+from .io import list_h5_names, open_h5
 from .teachers.global_descriptors import fit_pca_whitening
 
 
@@ -75,16 +75,36 @@ def top_pairs(sim: torch.Tensor, invalid: torch.Tensor, k: int, min_score: float
     return list(zip(rows.tolist(), idx[rows, cols].tolist()))
 
 
+def record(descriptors: Path, db_paths: list[Path], query_names: list[str], db_names: list[str], num_matched: int,
+           min_score, whiten: bool, whiten_reg: float) -> dict:
+    """The provenance record of a pairs file (a sidecar: pairs files take no comment): the conf, the names ranked
+    and the global descriptors' identities."""
+    return provenance.make_record(
+        "pairs_from_retrieval", {"num_matched": num_matched, "min_score": min_score, "whiten": whiten,
+                                 "whiten_reg": whiten_reg if whiten else None},
+        {"descriptors": provenance.file_identity(descriptors),
+         "db_descriptors": [provenance.file_identity(p) for p in db_paths],
+         "queries": {"names": provenance.names_sha256(query_names), "count": len(query_names)},
+         "db": {"names": provenance.names_sha256(db_names), "count": len(db_names)}})
+
+
+def pairs_text(pairs: list[tuple[str, str]]) -> str:
+    return "".join(f"{a} {b}\n" for a, b in pairs)
+
+
 def main(descriptors: Path, output: Path, num_matched: int, query_prefix=None, query_list=None,
          db_prefix=None, db_list=None, db_descriptors=None, min_score: float | None = 0.0,
-         whiten: bool = False, whiten_reg: float = 0.1) -> Path:
+         whiten: bool = False, whiten_reg: float = 0.1, overwrite: bool = False) -> Path:
     """Write the retrieval pairs of the queries (in ``descriptors``) against the database
     (in ``db_descriptors``: one file or several, default ``descriptors``) to output.
 
     whiten: learn a PCA whitening on all database descriptors and rank in the whitened space (view
     augmentation: real and virtual views together); ``whiten_reg`` shrinks it (adds that fraction of the mean
     eigenvalue before whitening, so that directions of little variance are not blown up). Whitened descriptors
-    are centred, so their cosines are negative as often as not: ``min_score`` is then not applied."""
+    are centred, so their cosines are negative as often as not: ``min_score`` is then not applied.
+
+    An existing output of the same provenance record (:func:`record`) is reused; one of another record is refused
+    unless overwrite; a file without our record (a hand-made pairs file) is never replaced."""
     logger.info("Extracting image pairs from a retrieval database.")
     if db_descriptors is None:
         db_descriptors = descriptors
@@ -99,6 +119,10 @@ def main(descriptors: Path, output: Path, num_matched: int, query_prefix=None, q
     if not query_names:
         raise ValueError("Could not find any query image.")
 
+    rec = record(descriptors, db_paths, query_names, db_names, num_matched, min_score, whiten, whiten_reg)
+    if provenance.prepare(output, rec, overwrite, "pairs file") == "reuse":
+        logger.info("Reusing %s: made from the same descriptors and conf.", output)
+        return Path(output)
     db_desc = read_descriptors(db_names, db_paths, name2db)
     query_desc = read_descriptors(query_names, [Path(descriptors)], {n: 0 for n in query_names_h5})
     if whiten:
@@ -111,7 +135,7 @@ def main(descriptors: Path, output: Path, num_matched: int, query_prefix=None, q
     self_pair = torch.from_numpy(np.array(query_names)[:, None] == np.array(db_names)[None])
     pairs = [(query_names[i], db_names[j]) for i, j in top_pairs(sim, self_pair, num_matched, min_score)]
     logger.info(f"Found {len(pairs)} pairs.")
-    write_pairs(output, pairs)
+    provenance.write_text(output, pairs_text(pairs), rec)
     return Path(output)
 
 
@@ -127,5 +151,6 @@ if __name__ == "__main__":
     parser.add_argument("--db_descriptors", type=Path, nargs="+")
     parser.add_argument("--whiten", action="store_true", help="PCA-whiten with all database descriptors first")
     parser.add_argument("--whiten_reg", type=float, default=0.1)
+    parser.add_argument("--overwrite", action="store_true", help="replace an output of ours made otherwise")
     args = parser.parse_args()
     main(**args.__dict__)

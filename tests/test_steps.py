@@ -116,7 +116,13 @@ def test_features_skip_existing_and_overwrite(dataset, tmp_path):
     extract_features.main(XFEAT, root, tmp_path, image_list=db[:3])
     with h5py.File(path, "r") as fd:
         assert fd[db[0]].attrs.get("marker") == 1 and db[2] in fd
-    extract_features.main(XFEAT, root, tmp_path, image_list=db[:1], overwrite=True)
+    extract_features.main(XFEAT, root, tmp_path, image_list=db[:1], overwrite=True)  # same record: reused
+    with h5py.File(path, "r") as fd:
+        assert fd[db[0]].attrs.get("marker") == 1
+    # another conf (as_half) is refused, then replaces the file with overwrite
+    with pytest.raises(ValueError, match="as_half was true, now false.*--overwrite"):
+        extract_features.main(XFEAT, root, tmp_path, image_list=db[:1], as_half=False)
+    extract_features.main(XFEAT, root, tmp_path, image_list=db[:1], as_half=False, overwrite=True)
     with h5py.File(path, "r") as fd:
         assert "marker" not in fd[db[0]].attrs and "__partial__" not in fd
 
@@ -176,7 +182,7 @@ def test_extract_global_and_retrieval(kind, dataset, features, tmp_path):
     extract_global.main(conf, root, tmp_path, db_list=db, query_list=queries, local_features=local)
     with h5py.File(path, "r") as fd:
         assert fd[db[0]].attrs.get("marker") == 1
-    with pytest.raises(ValueError, match="another database list"):
+    with pytest.raises(ValueError, match="inputs.db.count was"):
         extract_global.main(conf, root, tmp_path, db_list=db[:-1], local_features=local)
     other = {**conf, "model": {**conf["model"], "pca_dim": 4}}
     with pytest.raises(ValueError, match="overwrite=True"):
@@ -270,7 +276,9 @@ def test_match_features_skips_existing_and_overwrites(dataset, features, pairs, 
     with h5py.File(path, "r") as fd:
         assert fd[names_to_pair(q, r)].attrs.get("marker") == 1
     write_pairs(reversed_pairs, [(r, q)])
-    match_features.main(match_features.confs["NN-mutual"], reversed_pairs, features, matches=path, overwrite=True)
+    with pytest.raises(ValueError, match="conf.model.ratio_threshold"):  # another conf: refused, overwrite replaces
+        match_features.main(match_features.confs["NN-ratio"], reversed_pairs, features, matches=path)
+    match_features.main(match_features.confs["NN-ratio"], reversed_pairs, features, matches=path, overwrite=True)
     with h5py.File(path, "r") as fd:
         assert names_to_pair(q, r) not in fd and names_to_pair(r, q) in fd
     m_rev, _ = read_matches(path, q, r)

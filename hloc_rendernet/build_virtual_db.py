@@ -79,6 +79,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -91,10 +92,10 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from . import logger
+from . import logger, provenance
 from . import virtual_views as vv
 from .extract_features import load_image, read_image
-from .io import FormatError, clean_partial, list_h5_names, open_h5, require_file, write_group
+from .io import FormatError, atomic_h5, list_h5_names, open_h5, require_file, write_group
 from .render import SourceView, render, select_sources
 from .rendernet import KEYPOINT_FORMS, keypoint_descriptors, load_checkpoint, load_model
 from .rendernet import network_inputs as rendernet_inputs
@@ -566,6 +567,40 @@ def _check_existing(features: Path, done: set[str], mode: str, teacher: Optional
                          f"{name!r}), this checkpoint's teacher is {teacher!r}")
 
 
+def record(conf: dict, features_record: dict, global_record: dict, global_model: Path, checkpoint: Optional[Path],
+           dataset_root: Path, views: list[dict]) -> dict:
+    """The provenance record of a build: in virtual-geometry.h5 and the report, and appended to the ``derived`` list
+    of features.h5 / global-feats.h5 (the views change what those files are: downstream steps see a new identity).
+    Inputs: the real files' records (without what was derived from them), the fitted model, the checkpoint's sha256,
+    the dataset root and the views (their sha256)."""
+    return provenance.make_record("build_virtual_db", conf, {
+        "features": "record:" + provenance.record_hash(provenance.base_record(features_record)),
+        "global_features": "record:" + provenance.record_hash(provenance.base_record(global_record)),
+        "global_model": provenance.file_identity(global_model),
+        "checkpoint": provenance.checkpoint_identity(checkpoint),
+        "dataset": provenance.root_identity(dataset_root) if dataset_root is not None else None,
+        "views": {"sha256": provenance.sha256_of(views), "count": len(views)}})
+
+
+def _prepare_in_place(path: Path, rec: dict, build: dict, overwrite: bool, what: str) -> dict:
+    """The record to write into a real file the views go into: its own with this build derived. Virtual views of
+    another build (or of none recorded) are refused unless overwrite, which removes them (and their entry)."""
+    derived = rec.get("derived") or []
+    has_virtual = any(n.startswith(vv.VIRTUAL_PREFIX) for n in list_h5_names(path))
+    other = [d for d in derived if not provenance.same(d, build)]
+    if other or (has_virtual and not derived):
+        diff = provenance.first_difference(other[-1], build) if other else "virtual views without a build record"
+        if not overwrite:
+            raise provenance.ProvenanceError(f"{what} {path} already holds virtual views of another build ({diff}): "
+                                             f"{provenance.HOW}")
+        base = provenance.base_record(rec)
+        with atomic_h5(path, base, what) as out:
+            for name in [n for n in out.fd if n + "/" == vv.VIRTUAL_PREFIX]:
+                del out.fd[name]
+        rec = base
+    return provenance.with_derived(rec, build)
+
+
 def main(dataset_dir: Optional[Path], features: Path, global_features: Path, checkpoint: Optional[Path],
          outputs: Path, mode: str = "rendernet", poses: Optional[Path] = None, overwrite: bool = False,
          conf: Optional[dict] = None, views: Optional[list[dict]] = None, dataset=None, floors=None,
@@ -599,11 +634,8 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     gmodel = GlobalModel.load(global_model_path)
     outputs.mkdir(parents=True, exist_ok=True)
     geometry = outputs / GEOMETRY_FILE
-    for path, what in ((features, "features file"), (global_features, "global features file"),
-                       (geometry, "virtual geometry file")):
-        if path.exists():
-            with open_h5(path, "a", what=what) as fd:
-                clean_partial(fd)
+    frec = provenance.check_owned(features, ("extract_features",), "features file")
+    grec = provenance.check_owned(global_features, ("extract_global",), "global features file")
     fref = reference_group(features, "features file", ("keypoints", "descriptors"))
     gref = reference_group(global_features, "global features file", ("global_descriptor",))
     if gref["shapes"]["global_descriptor"] != (gmodel.dim,):
@@ -659,9 +691,14 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
             vv.sample_poses(dataset, floors, vv.resolve_conf(virtual_conf))
     views = list(views)
     total = len(views)
-    done = set() if overwrite else _done_names([features, global_features, geometry])
-    if not overwrite:
-        _check_existing(features, done & {v["name"] for v in views}, mode, local_teacher, global_source)
+    build = record(conf, frec, grec, global_model_path, checkpoint, getattr(dataset, "root", dataset_dir), views)
+    report_path = outputs / REPORT_FILE
+    provenance.prepare(geometry, build, overwrite, "virtual geometry file")
+    provenance.prepare(report_path, build, overwrite, "virtual database report")
+    frec = _prepare_in_place(features, frec, build, overwrite, "features file")
+    grec = _prepare_in_place(global_features, grec, build, overwrite, "global features file")
+    done = _done_names([features, global_features, geometry])  # only under matching records (checked above)
+    _check_existing(features, done & {v["name"] for v in views}, mode, local_teacher, global_source)
     todo = [v for v in views if v["name"] not in done]
     skipped_done = total - len(todo)
     report = {"mode": mode, "total": total, "skipped_done": skipped_done}
@@ -680,56 +717,59 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     describer = Describer(mode, net, gmodel, target, conf, device)
     ck_name = str(checkpoint) if checkpoint is not None else ""
     written, few, t0 = 0, [], time.perf_counter()
-    for view in tqdm(todo, desc=f"virtual views ({mode})", smoothing=0.1):
-        name, camera, T = view["name"], view["camera"], np.asarray(view["cam_from_world"], np.float64)
-        src_names = provider.choose(view)
-        sources = [provider.get(n) for n in src_names]
-        out = render(camera, T, sources, render_conf)
-        M = len(out["keypoints"])
-        if M < conf["min_keypoints"]:
-            few.append(name)
-            logger.warning("Virtual view %s: %d projected keypoints (< %d): skipped.", name, M, conf["min_keypoints"])
-            continue
-        desc, glob, dense = describer(out, camera)
-        kp = out["keypoints"].cpu().numpy().astype(np.float32)
-        feats = {"keypoints": cast_like(kp, fref["dtypes"], "keypoints"),
-                 "descriptors": cast_like(desc.astype(np.float32), fref["dtypes"], "descriptors"),
-                 "scores": cast_like(out["scores"].cpu().numpy().astype(np.float32), fref["dtypes"], "scores"),
-                 "image_size": cast_like(np.array([camera["width"], camera["height"]], np.int64), fref["dtypes"],
-                                     "image_size")}
-        if "dense_descriptors" in fref["dtypes"] and dense is not None:
-            feats["dense_descriptors"] = cast_like(dense.astype(np.float32), fref["dtypes"], "dense_descriptors")
-        unc = fref["uncertainty"]
-        attrs = {"rendernet_mode": mode, "checkpoint": ck_name, "local_teacher": str(local_teacher or ""),
-                 "global_teacher": gmodel.kind, "global_source": global_source}
-        geo = {"points3d": out["points3d"].cpu().numpy().astype(np.float32),
-               "camera": np.asarray(camera["params"], np.float64),
-               "cam_from_world": T,
-               "sources": np.array(src_names, dtype=h5py.string_dtype()),
-               "source_index": out["source"].cpu().numpy().astype(np.int32),
-               "source_keypoint": out["source_keypoint"].cpu().numpy().astype(np.int32)}
-        cam_attrs = {"model": camera["model"], "width": int(camera["width"]), "height": int(camera["height"])}
-        with open_h5(geometry, "a", what="virtual geometry file") as fd:
-            write_group(fd, name, geo, attrs={"mode": mode, "floor": str(view.get("floor") or ""),
+    files = [atomic_h5(geometry, build, "virtual geometry file"),
+             atomic_h5(global_features, grec, "global features file"),
+             atomic_h5(features, frec, "features file")] if todo else []
+    with contextlib.ExitStack() as stack:  # crash-safe writes (io.atomic_h5); a view is done when in all three
+        geo_out, glob_out, feat_out = [stack.enter_context(f) for f in files] or (None, None, None)
+        for view in tqdm(todo, desc=f"virtual views ({mode})", smoothing=0.1):
+            name, camera, T = view["name"], view["camera"], np.asarray(view["cam_from_world"], np.float64)
+            src_names = provider.choose(view)
+            sources = [provider.get(n) for n in src_names]
+            out = render(camera, T, sources, render_conf)
+            M = len(out["keypoints"])
+            if M < conf["min_keypoints"]:
+                few.append(name)
+                logger.warning("Virtual view %s: %d projected keypoints (< %d): skipped.", name, M, conf["min_keypoints"])
+                continue
+            desc, glob, dense = describer(out, camera)
+            kp = out["keypoints"].cpu().numpy().astype(np.float32)
+            feats = {"keypoints": cast_like(kp, fref["dtypes"], "keypoints"),
+                     "descriptors": cast_like(desc.astype(np.float32), fref["dtypes"], "descriptors"),
+                     "scores": cast_like(out["scores"].cpu().numpy().astype(np.float32), fref["dtypes"], "scores"),
+                     "image_size": cast_like(np.array([camera["width"], camera["height"]], np.int64), fref["dtypes"],
+                                         "image_size")}
+            if "dense_descriptors" in fref["dtypes"] and dense is not None:
+                feats["dense_descriptors"] = cast_like(dense.astype(np.float32), fref["dtypes"], "dense_descriptors")
+            unc = fref["uncertainty"]
+            attrs = {"rendernet_mode": mode, "checkpoint": ck_name, "local_teacher": str(local_teacher or ""),
+                     "global_teacher": gmodel.kind, "global_source": global_source}
+            geo = {"points3d": out["points3d"].cpu().numpy().astype(np.float32),
+                   "camera": np.asarray(camera["params"], np.float64),
+                   "cam_from_world": T,
+                   "sources": np.array(src_names, dtype=h5py.string_dtype()),
+                   "source_index": out["source"].cpu().numpy().astype(np.int32),
+                   "source_keypoint": out["source_keypoint"].cpu().numpy().astype(np.int32)}
+            cam_attrs = {"model": camera["model"], "width": int(camera["width"]), "height": int(camera["height"])}
+            write_group(geo_out.fd, name, geo, attrs={"mode": mode, "floor": str(view.get("floor") or ""),
                                               "scan": str(view.get("scan") or "")},
                         dataset_attrs={"camera": cam_attrs})
-        with open_h5(global_features, "a", what="global features file") as fd:
-            write_group(fd, name, {"global_descriptor": cast_like(glob.astype(np.float32), gref["dtypes"],
+            write_group(glob_out.fd, name, {"global_descriptor": cast_like(glob.astype(np.float32), gref["dtypes"],
                                                               "global_descriptor")}, attrs=attrs)
-        with open_h5(features, "a", what="features file") as fd:
-            write_group(fd, name, feats, attrs=attrs,
+            write_group(feat_out.fd, name, feats, attrs=attrs,
                         dataset_attrs={"keypoints": {"uncertainty": unc}} if unc is not None else None)
-        written += 1
-        del out, sources, desc, glob, dense, feats, geo
+            written += 1
+            for dst in (geo_out, glob_out, feat_out):
+                dst.tick()
+            del out, sources, desc, glob, dense, feats, geo
     dt = time.perf_counter() - t0
     report.update({"written": written, "skipped_few_keypoints": few,
                    "seconds_per_view": dt / written if written else None})
     logger.info("Virtual database (%s): wrote %d views (%.2f s each), skipped %d already built and %d with too few "
                 "keypoints; %d of the %d views not built before were valid. Geometry in %s.", mode, written,
                 dt / max(written, 1), skipped_done, len(few), report["valid"], total - skipped_done, geometry)
-    report_path = outputs / REPORT_FILE
     if written or not report_path.exists():  # a run that only found done views keeps the report of the build
-        report_path.write_text(json.dumps(report, indent=1, default=float))
+        provenance.write_text(report_path, json.dumps(report, indent=1, default=float), build)
     return geometry
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import logger
+from . import logger, provenance
 from .geometry import pose_error
 from .io import read_poses
 
@@ -94,22 +94,32 @@ def to_json_row(res: dict) -> dict:
     return row
 
 
-def write_json(path: Path, name: str, res: dict) -> Path:
-    """Add or replace row ``name`` in an evaluation JSON file (other rows are kept)."""
+def record(gt: Path | None, thresholds=THRESHOLDS, floor_pattern: str = FLOOR_PATTERN) -> dict:
+    """The provenance record of an evaluation JSON (a sidecar): the ground truth's identity and the conf, not the
+    rows (rows of several runs are merged into one file)."""
+    return provenance.make_record("evaluate", {"thresholds": thresholds, "floor_pattern": floor_pattern},
+                                  {"gt": provenance.file_identity(gt)})
+
+
+def write_json(path: Path, name: str, res: dict, gt: Path | None = None, overwrite: bool = False) -> Path:
+    """Add or replace row ``name`` in an evaluation JSON file (other rows are kept): only into a file of ours with
+    the same record (:func:`record`: the same ground truth); another record is refused unless overwrite (which
+    starts a new file), a file without our record always."""
     path = Path(path)
     data = {}
-    if path.exists():
+    rec = record(gt)
+    if provenance.prepare(path, rec, overwrite, "evaluation file") == "reuse":
         try:
             data = json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise ValueError(f"existing evaluation file {path} is not valid JSON ({e}); not overwriting it") from e
     data[name] = to_json_row(res)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2))
+    provenance.write_text(path, json.dumps(data, indent=2), rec)
     return path
 
 
-def main(results: Path, gt: Path, name: str = "Baseline", json_path: Path | None = None) -> dict:
+def main(results: Path, gt: Path, name: str = "Baseline", json_path: Path | None = None,
+         overwrite: bool = False) -> dict:
     """Evaluate, print the markdown table, optionally write the JSON row."""
     gt_poses = read_poses(gt)
     if not gt_poses:
@@ -119,7 +129,7 @@ def main(results: Path, gt: Path, name: str = "Baseline", json_path: Path | None
     print()
     print(details_table({name: res}))
     if json_path is not None:
-        write_json(json_path, name, res)
+        write_json(json_path, name, res, gt, overwrite)
         logger.info("Wrote row %r to %s.", name, json_path)
     return res
 
@@ -130,5 +140,6 @@ if __name__ == "__main__":
     parser.add_argument("--gt", type=Path, required=True)
     parser.add_argument("--name", default="Baseline", help="row name in the table and JSON")
     parser.add_argument("--json", type=Path, help="write/update this evaluation JSON file")
+    parser.add_argument("--overwrite", action="store_true", help="replace an evaluation file of ours of another gt")
     args = parser.parse_args()
-    main(args.results, args.gt, args.name, args.json)
+    main(args.results, args.gt, args.name, args.json, args.overwrite)

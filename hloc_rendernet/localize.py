@@ -34,7 +34,7 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from . import logger
+from . import logger, provenance
 from .geometry import reprojection_inliers, rotmat_to_qvec
 from .io import FormatError, find_pair, open_h5, parse_retrieval, require_file, write_poses
 from .pose_refinement import floor_of
@@ -294,15 +294,42 @@ def localize_query(query: str, camera: dict, retrieved: list[str], world_xyz, fe
     return log
 
 
+def record(dataset_dir, retrieval: Path, features: Path, matches: Path, conf: dict, virtual_geometry=None,
+           refiner=None, backend: str = "own") -> dict:
+    """The provenance record of a results file and its logs (sidecars): conf, backend, and the identities of the
+    dataset, the pairs, features, matches, virtual geometry and the refiner's conf and checkpoint."""
+    ckpt = getattr(refiner, "checkpoint", None)
+    return provenance.make_record("localize", {"conf": conf, "backend": backend,
+                                               "refinement": getattr(refiner, "conf", None) if refiner else None}, {
+        "dataset": provenance.root_identity(dataset_dir) if dataset_dir is not None else None,
+        "retrieval": provenance.file_identity(retrieval), "features": provenance.file_identity(features),
+        "matches": provenance.file_identity(matches), "virtual_geometry": provenance.file_identity(virtual_geometry),
+        "refiner_checkpoint": provenance.checkpoint_identity(ckpt) if ckpt else None})
+
+
+def check_inputs(retrieval: Path, features: Path, matches: Path):
+    """The matches were made from these features (their provenance records), else ProvenanceError naming both."""
+    from .match_features import made_from
+    rec = provenance.read_record(matches)
+    if rec is None or rec.get("step") != "match_features":
+        return  # a matches file of hloc's without our sidecar, or made by hand: nothing to check against
+    diff = made_from(rec, features)
+    if diff is not None:
+        raise provenance.ProvenanceError(f"matches file {matches} was not made from features file {features} "
+                                         f"({diff}): match again with these features")
+
+
 def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, results: Path,
          skip_matches: int | None = None, conf: dict | None = None, dataset=None,
-         virtual_geometry: Path | None = None, refiner=None) -> Path:
+         virtual_geometry: Path | None = None, refiner=None, overwrite: bool = False) -> Path:
     """Localize every query of a pairs file; writes ``results`` and ``{results}_logs.json``.
 
     dataset: anything with ``query_camera(name)``, ``world_xyz(name)`` (per-pixel world 3D of a
     database view) and ``database_view(name)``; an InLocDataset of ``dataset_dir`` by default.
     virtual_geometry: the ``virtual-geometry.h5`` of the virtual views the pairs name (VA);
     refiner: a :class:`~hloc_rendernet.pose_refinement.PoseRefiner` (PR).
+    The matches must have been made from ``features`` (their provenance records, :func:`check_inputs`); the results
+    and logs carry a record (:func:`record`): existing ones of another record are refused unless overwrite.
     """
     conf = {**confs["inloc"], **(conf or {})}
     if skip_matches is not None:
@@ -310,6 +337,10 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
     retrieval_dict = parse_retrieval(retrieval)
     if not retrieval_dict:
         raise FormatError(f"retrieval pairs file {retrieval} has no pairs")
+    check_inputs(retrieval, features, matches)
+    logs_path = Path(f"{results}_logs.json")
+    rec = record(getattr(dataset, "root", dataset_dir), retrieval, features, matches, conf, virtual_geometry, refiner)
+    provenance.prepare_all([Path(results), logs_path], rec, overwrite, "results file")  # recomputed: it is cheap
     if dataset is None:
         from .datasets.inloc import InLocDataset
         dataset = InLocDataset(dataset_dir)
@@ -334,8 +365,8 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
             logs["loc"][query] = log
     db3d.close()
     write_poses(results, poses)
-    logs_path = Path(f"{results}_logs.json")
-    logs_path.write_text(json.dumps(logs, indent=1))
+    provenance.write_record(results, rec)
+    provenance.write_text(logs_path, json.dumps(logs, indent=1), rec)
     failed = sum(not v["success"] for v in logs["loc"].values())
     logger.info("Localized %d/%d queries; results in %s, logs in %s.",
                 len(logs["loc"]) - failed, len(logs["loc"]), results, logs_path)
@@ -357,6 +388,7 @@ if __name__ == "__main__":
                         "retrieved view, the hypothesis most pooled correspondences agree with kept (the VA rows')")
     parser.add_argument("--fallback_to_retrieved", action="store_true",
                         help="write the top retrieved view's pose for failed queries (complete submissions)")
+    parser.add_argument("--overwrite", action="store_true", help="replace results of ours made otherwise")
     args = parser.parse_args()
     from .datasets.inloc import InLocDataset
     dataset = InLocDataset(args.dataset_dir, cache_dir=args.results.parent)  # cutout poses cached beside the results
@@ -366,4 +398,4 @@ if __name__ == "__main__":
         refiner = PoseRefiner(dataset, args.features, args.refine_checkpoint)
     main(args.dataset_dir, args.retrieval, args.features, args.matches, args.results, args.skip_matches,
          conf={"fallback_to_retrieved": args.fallback_to_retrieved, "hypotheses": args.hypotheses}, dataset=dataset,
-         virtual_geometry=args.virtual_geometry, refiner=refiner)
+         virtual_geometry=args.virtual_geometry, refiner=refiner, overwrite=args.overwrite)

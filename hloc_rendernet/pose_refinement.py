@@ -93,6 +93,7 @@ class PoseRefiner:
         if conf["matcher"] not in match_confs:
             raise ValueError(f"pose refinement: unknown matcher {conf['matcher']!r} (known: {sorted(match_confs)})")
         self.conf = conf
+        self.checkpoint = None if checkpoint is None else Path(checkpoint)  # its sha256 goes to the results record
         self.device = torch.device(conf["device"] or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.net, ckpt = None, {}
         if conf["describe"] == "rendernet":

@@ -45,7 +45,12 @@ def build_env(root, ds_dir) -> dict:
     clean = root / "clean"
     conf = extract_features.confs["xfeat"]
     feats = extract_features.main(conf, ds_dir, feature_path=clean / "feats.h5", image_list=db)
-    extract_features.main(extract_features.with_resize_max(conf, 320), ds_dir, feature_path=feats, image_list=query)
+    # the query at another resize: extracted apart (a features file holds one conf, its provenance record), then
+    # its group copied in (a test shortcut: the file's record names the database's conf)
+    qfeats = extract_features.main(extract_features.with_resize_max(conf, 320), ds_dir,
+                                   feature_path=root / "query-feats.h5", image_list=query)
+    with h5py.File(qfeats, "r") as src, h5py.File(feats, "a") as dst:
+        src.copy(src[query[0]], dst, name=query[0])
     vlad = {"output": "global-feats", "model": {"name": "vlad", "num_words": 16, "kmeans_iters": 10, "pca_dim": 64}}
     extract_global.main(vlad, ds_dir, db_list=db, local_features=feats, global_path=clean / "global-feats.h5")
     gmodel = GlobalModel.load(clean / "global-feats-model.npz")

@@ -64,7 +64,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from . import extract_features, extract_global, localize, logger, match_features, pairs_from_retrieval
+from . import extract_features, extract_global, localize, logger, match_features, pairs_from_retrieval, provenance
 from .geometry import camera_matrix, rotmat_to_qvec
 from .io import list_h5_names, open_h5, parse_retrieval
 from .teachers import get_model
@@ -393,7 +393,9 @@ def fit_global(conf, image_dir: Path, db_list, local_features: Path | None = Non
         _check_local_conf(Path(local_features), db_names[0], image_dir, local_conf)
     inputs = extract_global._inputs(conf, Path(image_dir), export_dir, db_names, local_features)
     model_path.parent.mkdir(parents=True, exist_ok=True)
-    _, _, refitted = extract_global.load_or_fit(conf, model_path, inputs, overwrite, extract_global.names_tag(db_names))
+    record = extract_global.model_record(conf, Path(image_dir), db_names, Path(local_features) if from_features else None)
+    _, _, refitted = extract_global.load_or_fit(conf, model_path, inputs, overwrite, extract_global.names_tag(db_names),
+                                                record)
     return hloc_global_conf(conf, local_conf, model_path, from_features), model_path, refitted
 
 
@@ -469,9 +471,9 @@ def _own_extract_global(conf, image_dir, export_dir=None, db_list=None, query_li
 
 
 def _own_pairs(descriptors, output, num_matched, query_prefix=None, query_list=None, db_prefix=None, db_list=None,
-               db_descriptors=None):
+               db_descriptors=None, overwrite=False):
     return pairs_from_retrieval.main(descriptors, output, num_matched, query_prefix, query_list, db_prefix, db_list,
-                                     db_descriptors)
+                                     db_descriptors, overwrite=overwrite)
 
 
 def _own_match(conf, pairs, features, export_dir=None, matches=None, features_ref=None, overwrite=False):
@@ -479,8 +481,10 @@ def _own_match(conf, pairs, features, export_dir=None, matches=None, features_re
     return match_features.main(conf, Path(pairs), features, export_dir, matches, features_ref, overwrite)
 
 
-def _own_localize(dataset_dir, retrieval, features, matches, results, skip_matches=None, dataset=None, conf=None):
-    return localize.main(dataset_dir, retrieval, features, matches, results, skip_matches, conf=conf, dataset=dataset)
+def _own_localize(dataset_dir, retrieval, features, matches, results, skip_matches=None, dataset=None, conf=None,
+                  overwrite=False):
+    return localize.main(dataset_dir, retrieval, features, matches, results, skip_matches, conf=conf, dataset=dataset,
+                         overwrite=overwrite)
 
 
 # ---- hloc backend
@@ -494,8 +498,14 @@ def _hloc_extract_local(conf, image_dir, export_dir=None, as_half=True, image_li
             raise ValueError("Give either export_dir or feature_path")
         feature_path = Path(export_dir, hconf["output"] + ".h5")
     names = _names_list(image_list)
-    return Path(h_extract.main(hconf, Path(image_dir), None if export_dir is None else Path(export_dir), as_half,
-                               names, Path(feature_path), overwrite))
+    ours = extract_features.confs[conf] if isinstance(conf, str) and conf in extract_features.confs else \
+        conf if isinstance(conf, dict) else hconf
+    rec = extract_features.record(ours, Path(image_dir), as_half)  # the own backend's: both write the same file
+    provenance.prepare(feature_path, rec, overwrite, "features file")  # hloc then skips the names there
+    path = Path(h_extract.main(hconf, Path(image_dir), None if export_dir is None else Path(export_dir), as_half,
+                               names, Path(feature_path), False))
+    provenance.write_record(path, rec)  # a sidecar: the file is hloc's
+    return path
 
 
 def _hloc_extract_global(conf, image_dir, export_dir=None, db_list=None, query_list=None, local_features=None,
@@ -518,28 +528,46 @@ def _hloc_extract_global(conf, image_dir, export_dir=None, db_list=None, query_l
             raise ValueError("Give either export_dir or global_path")
         global_path = Path(export_dir, (ours or hconf)["output"] + ".h5")
     global_path = Path(global_path)
+    refitted = False
     if ours is not None:
         if ours["model"]["name"] == "vlad" and local_features is None:
             local_features = _hloc_extract_local(local_conf or ours.get("local_features", "xfeat"), image_dir,
                                                  export_dir, image_list=names)
-        hconf, _, refitted = fit_global(ours, image_dir, db_names, local_features, export_dir, model_path,
-                                        local_conf, overwrite, global_path)
-        overwrite = overwrite or refitted
+        if global_path.exists():
+            provenance.check_owned(global_path, "extract_global", "global features file")
+        hconf, model_path, refitted = fit_global(ours, image_dir, db_names, local_features, export_dir, model_path,
+                                                 local_conf, overwrite, global_path)
+        used = local_features if hconf["model"]["half_inputs"] else None
+        rec = extract_global.record(ours, Path(image_dir), model_path, used, as_half)
+    else:
+        rec = provenance.make_record("extract_global", {**hconf, "as_half": as_half},
+                                     {"images": provenance.root_identity(image_dir)})
+    state = provenance.prepare(global_path, rec, overwrite, "global features file")
     global_path.parent.mkdir(parents=True, exist_ok=True)
-    h_extract.main(hconf, Path(image_dir), None, as_half, names, global_path, overwrite)
+    h_extract.main(hconf, Path(image_dir), None, as_half, names, global_path, state == "reuse" and refitted)
+    provenance.write_record(global_path, rec)
     return global_path
 
 
 def _hloc_pairs(descriptors, output, num_matched, query_prefix=None, query_list=None, db_prefix=None, db_list=None,
-                db_descriptors=None):
+                db_descriptors=None, overwrite=False):
     from hloc import pairs_from_retrieval as h_pairs
     db_paths = [descriptors] if db_descriptors is None else (
         [db_descriptors] if isinstance(db_descriptors, (str, Path)) else list(db_descriptors))
     db_all = sorted({n for p in db_paths for n in list_h5_names(p)})
-    num_db = len(pairs_from_retrieval.parse_names(db_prefix, db_list, db_all, "database"))
+    db_names = pairs_from_retrieval.parse_names(db_prefix, db_list, db_all, "database")
+    num_db = len(db_names)
+    query_names = pairs_from_retrieval.parse_names(query_prefix, query_list, list_h5_names(descriptors), "query")
+    rec = pairs_from_retrieval.record(Path(descriptors), [Path(p) for p in db_paths], query_names, db_names,
+                                      num_matched, 0.0, False, 0.1)
+    rec["conf"]["backend"] = "hloc"
+    rec["conf_hash"] = provenance.sha256_of(rec["conf"])
+    if provenance.prepare(output, rec, overwrite, "pairs file") == "reuse":
+        return Path(output)
     h_pairs.main(Path(descriptors), Path(output), min(num_matched, num_db), query_prefix=query_prefix,
                  query_list=_names_list(query_list), db_prefix=db_prefix, db_list=_names_list(db_list),
                  db_descriptors=None if db_descriptors is None else [Path(p) for p in db_paths])
+    provenance.write_record(Path(output), rec)
     return Path(output)
 
 
@@ -547,9 +575,19 @@ def _hloc_match(conf, pairs, features, export_dir=None, matches=None, features_r
     from hloc import match_features as h_match
     hconf = _conf_hloc("match_features", conf, match_features.confs, hloc_match_conf)
     features = Path(features) if isinstance(features, Path) or Path(features).exists() else features
-    return Path(h_match.main(hconf, Path(pairs), features, None if export_dir is None else Path(export_dir),
+    fq = features if isinstance(features, Path) else Path(export_dir, features + ".h5")
+    fr = fq if features_ref is None else Path(features_ref)
+    if matches is None:
+        matches = Path(export_dir, f'{fq.stem}_{hconf["output"]}_{Path(pairs).stem}.h5')
+    ours = match_features.confs[conf] if isinstance(conf, str) and conf in match_features.confs else \
+        conf if isinstance(conf, dict) else hconf
+    rec = match_features.record(ours, fq, fr)
+    provenance.prepare(matches, rec, overwrite, "matches file")  # hloc then skips the pairs there
+    out = Path(h_match.main(hconf, Path(pairs), features, None if export_dir is None else Path(export_dir),
                              None if matches is None else Path(matches),
-                             None if features_ref is None else Path(features_ref), overwrite))
+                             None if features_ref is None else Path(features_ref), False))
+    provenance.write_record(out, rec)
+    return out
 
 
 INLOC_FOCAL = 4032.0 * 28.0 / 36.0  # localize_inloc's query focal, whatever the image size
@@ -606,7 +644,8 @@ class _SeededPycolmap(types.ModuleType):
         return options
 
 
-def _hloc_localize(dataset_dir, retrieval, features, matches, results, skip_matches=None, dataset=None, conf=None):
+def _hloc_localize(dataset_dir, retrieval, features, matches, results, skip_matches=None, dataset=None, conf=None,
+                   overwrite=False):
     """hloc's localize_inloc (the stock baseline), which reads the InLoc files itself; it writes
     ``{results}_logs.pkl`` and, converted, ``{results}_logs.json``. skip_matches defaults to ours (10).
 
@@ -624,6 +663,11 @@ def _hloc_localize(dataset_dir, retrieval, features, matches, results, skip_matc
     if dataset is None:
         from .datasets.inloc import InLocDataset
         dataset = InLocDataset(dataset_dir)
+    localize.check_inputs(retrieval, features, matches)
+    rec = localize.record(getattr(dataset, "root", dataset_dir), retrieval, features, matches,
+                          {**conf, "skip_matches": skip_matches}, backend="hloc")
+    written = [Path(results), Path(f"{results}_logs.json"), Path(f"{results}_logs.pkl")]
+    provenance.prepare_all(written, rec, overwrite, "results file")
     reason = _inloc_camera_mismatch(dataset, list(parse_retrieval(retrieval)))
     if reason is None:
         stock = localize_inloc.pycolmap
@@ -638,10 +682,15 @@ def _hloc_localize(dataset_dir, retrieval, features, matches, results, skip_matc
             localize_inloc.pycolmap = stock
     if reason is not None:
         logger.warning("Stock localize_inloc not used: %s. Localizing with hloc_rendernet.localize instead.", reason)
+        for p in written:  # absent or removed above: what is there now localize_inloc wrote before failing
+            if p.exists():
+                p.unlink()
         return localize.main(dataset_dir, retrieval, features, matches, results, skip_matches, conf=conf,
-                             dataset=dataset)
+                             dataset=dataset, overwrite=overwrite)
     _json_logs_from_inloc(Path(f"{results}_logs.pkl"), Path(results),
                           {"skip_matches": skip_matches, "ransac_seed": conf["ransac_seed"]})
+    for p in written:
+        provenance.write_record(p, rec)
     return Path(results)
 
 

@@ -18,7 +18,8 @@ import argparse
 import json
 from pathlib import Path
 
-from hloc_rendernet import evaluate, extract_features, extract_global, hloc_plugin, logger, match_features
+from hloc_rendernet import (evaluate, extract_features, extract_global, hloc_plugin, localize, logger, match_features,
+                            provenance)
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import parse_retrieval
 
@@ -40,11 +41,15 @@ def find_gt(dataset_dir: Path, gt: Path | None) -> Path | None:
     return candidate if candidate.exists() else None
 
 
-def localized_already(results: Path, pairs: Path, features: Path, matches: Path) -> bool:
-    """Whether ``results`` and its JSON logs exist and cover every query of ``pairs`` with these features and
-    matches: the baseline is then reused (delete the results file to localize again)."""
+def localized_already(results: Path, pairs: Path, features: Path, matches: Path, record: dict | None = None) -> bool:
+    """Whether ``results`` and its JSON logs exist, carry ``record`` (their provenance: the same pairs, features,
+    matches and conf) and cover every query of ``pairs``: the baseline is then reused."""
     logs_path = Path(f"{results}_logs.json")
     if not (Path(results).exists() and logs_path.exists()):
+        return False
+    if record is not None and not all(provenance.read_record(p) is not None
+                                      and provenance.same(provenance.read_record(p), record)
+                                      for p in (Path(results), logs_path)):
         return False
     try:
         logs = json.loads(logs_path.read_text())
@@ -69,12 +74,14 @@ def local_conf(local: str, resize_max: int | None = None, backend: str = "own") 
 def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = DEFAULTS["local"],
         global_: str = DEFAULTS["global"], matcher: str = DEFAULTS["matcher"],
         num_retrieved: int = DEFAULTS["num_retrieved"], resize_max: int | None = None,
-        row: str = "Baseline", backend: str | None = "auto") -> dict | None:
+        row: str = "Baseline", backend: str | None = "auto", overwrite: bool = False) -> dict | None:
     """Run the baseline; returns the evaluation (None without ground truth).
 
     resize_max: override the local features' resize (images larger than this are downscaled);
     choose it so that the queries' focal length in pixels is close to the database images'.
     backend: 'hloc', 'own' or 'auto' (None: auto), see the module docstring.
+    overwrite: replace outputs of ours made with other options or inputs (their provenance records differ); files
+    with a matching record are reused, files without our record are never touched (see the README).
     """
     dataset_dir, outputs = Path(dataset_dir), Path(outputs)
     outputs.mkdir(parents=True, exist_ok=True)
@@ -86,23 +93,28 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = D
     gt = find_gt(dataset_dir, gt)
 
     lconf = local_conf(local, resize_max, steps.backend)
-    features = steps.extract_local(lconf, dataset_dir, outputs, image_list=query_names + db_names)
+    features = steps.extract_local(lconf, dataset_dir, outputs, image_list=query_names + db_names,
+                                   overwrite=overwrite)
     global_feats = steps.extract_global(global_, dataset_dir, outputs, db_list=db_names, query_list=query_names,
-                                        local_features=features, local_conf=lconf)
+                                        local_features=features, local_conf=lconf, overwrite=overwrite)
     pairs = outputs / f"pairs-query-{global_}{num_retrieved}.txt"
-    steps.pairs_from_retrieval(global_feats, pairs, num_retrieved, query_list=query_names, db_list=db_names)
+    steps.pairs_from_retrieval(global_feats, pairs, num_retrieved, query_list=query_names, db_list=db_names,
+                               overwrite=overwrite)
     matches = steps.match(matcher, pairs, features, outputs,
-                          matches=outputs / f"matches-{local}-{matcher}_{pairs.stem}.h5")
+                          matches=outputs / f"matches-{local}-{matcher}_{pairs.stem}.h5", overwrite=overwrite)
     results = outputs / f"InLoc_hloc-rendernet_{local}_{matcher}_{global_}{num_retrieved}_baseline.txt"
-    if localized_already(results, pairs, features, matches):
-        logger.info("Reusing %s: it localizes every query of %s (delete it to localize again).", results, pairs)
+    loc_conf = {"fallback_to_retrieved": gt is None}
+    record = localize.record(dataset_dir, pairs, features, matches, {**localize.confs["inloc"], **loc_conf}) \
+        if steps.backend == "own" else None
+    if localized_already(results, pairs, features, matches, record):
+        logger.info("Reusing %s: it localizes every query of %s with the same inputs.", results, pairs)
     else:
-        steps.localize_baseline(dataset_dir, pairs, features, matches, results, dataset=dataset,
-                                conf={"fallback_to_retrieved": gt is None})
+        steps.localize_baseline(dataset_dir, pairs, features, matches, results, dataset=dataset, conf=loc_conf,
+                                overwrite=overwrite)
     if gt is None:
         logger.info("No ground truth: submit %s to visuallocalization.net.", results)
         return None
-    return evaluate.main(results, gt, name=row, json_path=outputs / "eval.json")
+    return evaluate.main(results, gt, name=row, json_path=outputs / "eval.json", overwrite=overwrite)
 
 
 def add_arguments(parser: argparse.ArgumentParser, outputs_required: bool = True) -> argparse.ArgumentParser:
@@ -118,6 +130,9 @@ def add_arguments(parser: argparse.ArgumentParser, outputs_required: bool = True
     parser.add_argument("--resize_max", type=int, help="override the local features' resize_max")
     parser.add_argument("--backend", choices=hloc_plugin.BACKENDS,
                         help="hloc's own steps, ours, or auto (default): hloc where it is importable")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace outputs of ours made with other options or inputs (never a file without our "
+                        "provenance record)")
     return parser
 
 
@@ -127,4 +142,4 @@ if __name__ == "__main__":
     parser.add_argument("--gt", type=Path, help="ground-truth poses (default: DATASET/query_poses.txt if present)")
     args = add_arguments(parser).parse_args()
     run(args.dataset, args.outputs, args.gt, args.local, args.global_, args.matcher, args.num_retrieved,
-        args.resize_max, backend=args.backend)
+        args.resize_max, backend=args.backend, overwrite=args.overwrite)

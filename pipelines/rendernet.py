@@ -29,7 +29,7 @@ import shutil
 from pathlib import Path
 
 from hloc_rendernet import (build_virtual_db, evaluate, extract_features, extract_global, localize, logger,
-                            match_features, pairs_from_retrieval, train)
+                            match_features, pairs_from_retrieval, provenance, train)
 from hloc_rendernet import virtual_views as vv
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import list_h5_names
@@ -89,79 +89,108 @@ def row_slug(row: str) -> str:
 
 def database_files(dataset: InLocDataset, outputs: Path, local: str = inloc.DEFAULTS["local"],
                    global_: str = inloc.DEFAULTS["global"], matcher: str = inloc.DEFAULTS["matcher"],
-                   num_retrieved: int = inloc.DEFAULTS["num_retrieved"], resize_max: int | None = None) -> dict:
-    """The real database's hloc files (our steps, which skip what exists: run after the baseline, they only
-    return its paths): features, global features + fitted model, baseline pairs and matches."""
+                   num_retrieved: int = inloc.DEFAULTS["num_retrieved"], resize_max: int | None = None,
+                   overwrite: bool = False) -> dict:
+    """The real database's hloc files (our steps, which reuse what their provenance records match: run after the
+    baseline, they only return its paths): features, global features + fitted model, baseline pairs and matches."""
     db_names, query_names = dataset.database_names(), dataset.query_names()
     local_conf = extract_features.with_resize_max(extract_features.confs[local], resize_max)
-    features = extract_features.main(local_conf, dataset.root, outputs, image_list=query_names + db_names)
+    features = extract_features.main(local_conf, dataset.root, outputs, image_list=query_names + db_names,
+                                     overwrite=overwrite)
     global_feats = extract_global.main(extract_global.confs[global_], dataset.root, outputs, db_list=db_names,
-                                       query_list=query_names, local_features=features)
+                                       query_list=query_names, local_features=features, overwrite=overwrite)
     pairs = outputs / f"pairs-query-{global_}{num_retrieved}.txt"
-    if not pairs.exists():
-        pairs_from_retrieval.main(global_feats, pairs, num_retrieved, query_list=query_names, db_list=db_names)
+    if not (pairs.exists() and provenance.read_record(pairs) is not None
+            and provenance.read_record(pairs).get("conf", {}).get("backend") == "hloc"):  # the hloc backend's: kept
+        pairs_from_retrieval.main(global_feats, pairs, num_retrieved, query_list=query_names, db_list=db_names,
+                                  overwrite=overwrite)  # reused under a matching record, a hand-made file refused
     matches = match_features.main(match_features.confs[matcher], pairs, features, outputs,
-                                  matches=outputs / f"matches-{local}-{matcher}_{pairs.stem}.h5")
+                                  matches=outputs / f"matches-{local}-{matcher}_{pairs.stem}.h5", overwrite=overwrite)
     return {"features": Path(features), "global_features": Path(global_feats),
             "global_model": Path(global_feats).with_name(Path(global_feats).stem + "-model.npz"),
             "pairs": pairs, "matches": Path(matches), "db_names": db_names, "query_names": query_names,
             "local": local, "global": global_, "matcher": matcher, "num_retrieved": num_retrieved}
 
 
-def _copy(src: Path, dst: Path):
-    """Copy src to dst atomically (a half-copied file never has dst's name); existing dst kept."""
+def _copy(src: Path, dst: Path, overwrite: bool = False, kept=None):
+    """Copy src (and its provenance sidecar) to dst atomically (a half-copied file never has dst's name).
+
+    An existing dst is kept if it is a copy of src: its record, without what build_virtual_db derived, is src's
+    (``kept(dst_record, src_record)`` decides instead when given); a stale copy of ours is replaced under
+    overwrite, else refused; a file without our record is never touched."""
+    src_rec = provenance.read_record(src)
     if dst.exists():
-        return dst
-    tmp = dst.with_name(dst.name + ".partial")
+        old = provenance.check_owned(dst, src_rec["step"] if src_rec else "?", "copied file")
+        ok = kept(old, src_rec) if kept is not None else \
+            src_rec is not None and provenance.same(provenance.base_record(old), provenance.base_record(src_rec))
+        if ok:
+            return dst
+        if not overwrite:
+            diff = provenance.first_difference(provenance.base_record(old), src_rec or {})
+            raise provenance.ProvenanceError(f"{dst} is not a copy of {src} any more ({diff}): {provenance.HOW}")
+        provenance.remove(dst)
+    tmp = dst.with_name(dst.name + ".copy-partial")
     shutil.copyfile(src, tmp)
+    if provenance.sidecar(src).exists():
+        shutil.copyfile(provenance.sidecar(src), provenance.sidecar(dst))
     tmp.replace(dst)
     return dst
 
 
 def virtual_database(dataset: InLocDataset, files: dict, row_dir: Path, checkpoint: Path | None, mode: str,
-                     build_conf: dict | None = None, virtual_conf: dict | None = None) -> dict:
-    """Copies of the real files with the virtual views of ``mode`` added; returns the row's file paths."""
+                     build_conf: dict | None = None, virtual_conf: dict | None = None, overwrite: bool = False) -> dict:
+    """Copies of the real files with the virtual views of ``mode`` added; returns the row's file paths.
+
+    The copies carry the real files' provenance records; build_virtual_db appends its own to their ``derived``
+    list, so a build with another checkpoint or conf is refused (or, with overwrite, its views replaced)."""
     row_dir.mkdir(parents=True, exist_ok=True)
-    features = _copy(files["features"], row_dir / files["features"].name)
-    global_feats = _copy(files["global_features"], row_dir / files["global_features"].name)
-    _copy(files["global_model"], row_dir / files["global_model"].name)
-    matches = _copy(files["matches"], row_dir / files["matches"].name)
+    features = _copy(files["features"], row_dir / files["features"].name, overwrite)
+    global_feats = _copy(files["global_features"], row_dir / files["global_features"].name, overwrite)
+    _copy(files["global_model"], row_dir / files["global_model"].name, overwrite)
     geometry = build_virtual_db.main(dataset.root, features, global_feats, checkpoint, row_dir, mode=mode,
-                                     conf=build_conf, dataset=dataset, virtual_conf=virtual_conf)
+                                     conf=build_conf, dataset=dataset, virtual_conf=virtual_conf, overwrite=overwrite)
+    # the baseline's matches, kept while they were made from (an ancestor of) the row's features
+    matches = _copy(files["matches"], row_dir / files["matches"].name, overwrite,
+                    kept=lambda old, src: old.get("conf_hash") == (src or {}).get("conf_hash")
+                    and match_features.made_from(old, features) is None)
     return {"features": features, "global_features": global_feats, "matches": matches, "geometry": geometry,
             "virtual_names": list_h5_names(geometry)}
 
 
 def localize_va(dataset: InLocDataset, files: dict, vdb: dict, row_dir: Path, results: Path,
-                refiner: PoseRefiner | None = None, fallback: bool = False, loc_conf: dict | None = None) -> Path:
+                refiner: PoseRefiner | None = None, fallback: bool = False, loc_conf: dict | None = None,
+                overwrite: bool = False) -> Path:
     """Retrieval over real + virtual views (whitened together), matching of the new pairs, VA (+ PR) PnP.
 
     loc_conf: over :data:`localize.confs` ``inloc`` (e.g. ``ransac_seed``)."""
     pairs = row_dir / f"pairs-query-va-{files['global']}{files['num_retrieved']}.txt"
     pairs_from_retrieval.main(vdb["global_features"], pairs, files["num_retrieved"], query_list=files["query_names"],
-                              db_list=files["db_names"] + vdb["virtual_names"], whiten=True)
-    match_features.main(match_features.confs[files["matcher"]], pairs, vdb["features"], matches=vdb["matches"])
+                              db_list=files["db_names"] + vdb["virtual_names"], whiten=True, overwrite=overwrite)
+    match_features.main(match_features.confs[files["matcher"]], pairs, vdb["features"], matches=vdb["matches"],
+                        overwrite=overwrite)
     return localize.main(dataset.root, pairs, vdb["features"], vdb["matches"], results, dataset=dataset,
                          virtual_geometry=vdb["geometry"], refiner=refiner,
-                         conf={**(loc_conf or {}), "fallback_to_retrieved": fallback})
+                         conf={**(loc_conf or {}), "fallback_to_retrieved": fallback}, overwrite=overwrite)
 
 
 def localize_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, checkpoints: dict, results: Path,
                  fallback: bool = False, refine_conf: dict | None = None, build_conf: dict | None = None,
-                 virtual_conf: dict | None = None, loc_conf: dict | None = None) -> Path:
+                 virtual_conf: dict | None = None, loc_conf: dict | None = None, overwrite: bool = False) -> Path:
     """Localize every query as one row of :data:`ROWS` does, into ``results`` (a VA row's virtual database, in
     OUTPUTS/virtual, built or reused); returns ``results``. loc_conf: over :func:`localization_conf`."""
     spec = ROWS[row]
     loc_conf = {**localization_conf(row), **(loc_conf or {})}
     if spec["mode"] is None:  # a baseline with our localize: the baseline's own pairs, features and matches
         return localize.main(dataset.root, files["pairs"], files["features"], files["matches"], results,
-                             dataset=dataset, conf={**loc_conf, "fallback_to_retrieved": fallback})
+                             dataset=dataset, conf={**loc_conf, "fallback_to_retrieved": fallback},
+                             overwrite=overwrite)
     ckpt = checkpoints.get(spec["checkpoint"])
     vdir = row_dir(outputs, row)  # VA + PR shares the virtual database of the VA row
     vdb = virtual_database(dataset, files, vdir, ckpt, spec["mode"], {**spec["build"], **(build_conf or {})},
-                           virtual_conf)
+                           virtual_conf, overwrite)
     refiner = PoseRefiner(dataset, vdb["features"], ckpt, refinement_conf(files, refine_conf)) if spec["pr"] else None
-    return localize_va(dataset, files, vdb, vdir, results, refiner, fallback=fallback, loc_conf=loc_conf)
+    return localize_va(dataset, files, vdb, vdir, results, refiner, fallback=fallback, loc_conf=loc_conf,
+                       overwrite=overwrite)
 
 
 def localization_conf(row: str) -> dict:
@@ -182,15 +211,16 @@ def results_name(files: dict, row: str) -> str:
 
 
 def run_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, checkpoints: dict, gt: Path | None,
-            refine_conf: dict | None = None, build_conf: dict | None = None, virtual_conf: dict | None = None):
+            refine_conf: dict | None = None, build_conf: dict | None = None, virtual_conf: dict | None = None,
+            overwrite: bool = False):
     """One row of :data:`ROWS` other than the stock Baseline; returns its evaluation (None without ground truth)."""
     results = localize_row(dataset, files, outputs, row, checkpoints, outputs / results_name(files, row),
                            fallback=gt is None, refine_conf=refine_conf, build_conf=build_conf,
-                           virtual_conf=virtual_conf)
+                           virtual_conf=virtual_conf, overwrite=overwrite)
     if gt is None:
         logger.info("%s: no ground truth; submit %s to visuallocalization.net.", row, results)
         return None
-    return evaluate.main(results, gt, name=row, json_path=outputs / "eval.json")
+    return evaluate.main(results, gt, name=row, json_path=outputs / "eval.json", overwrite=overwrite)
 
 
 def train_conf(dataset_dir: Path, global_model: Path, overrides: dict | None = None, base: Path = TRAIN_CONF) -> dict:
@@ -246,7 +276,7 @@ def _best(stage_dir: Path) -> Path:
 
 def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROWS), checkpoints: dict | None = None,
         train_overrides: dict | None = None, refine_conf: dict | None = None, build_conf: dict | None = None,
-        virtual_conf: dict | None = None, **inloc_kwargs) -> dict:
+        virtual_conf: dict | None = None, overwrite: bool = False, **inloc_kwargs) -> dict:
     """The rows of the ablation table on one dataset; prints and returns {row: evaluation}.
 
     checkpoints: {"pretrain" | "finetune" | "render_image": path}; the missing ones the rows need are trained.
@@ -260,9 +290,11 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
     backend = inloc_kwargs.pop("backend", None)  # the baseline's steps; VA / PR use ours on the same files
     results = {}
     if "Baseline" in rows:
-        results["Baseline"] = inloc.run(dataset_dir, outputs, gt, row="Baseline", backend=backend, **inloc_kwargs)
+        results["Baseline"] = inloc.run(dataset_dir, outputs, gt, row="Baseline", backend=backend, overwrite=overwrite,
+                                        **inloc_kwargs)
     dataset = InLocDataset(dataset_dir, cache_dir=outputs)
-    files = database_files(dataset, outputs, **{k: v for k, v in inloc_kwargs.items() if v is not None})
+    files = database_files(dataset, outputs, **{k: v for k, v in inloc_kwargs.items() if v is not None},
+                           overwrite=overwrite)
     need = {ROWS[r]["checkpoint"] for r in rows if ROWS[r] is not None and ROWS[r]["checkpoint"] is not None}
     checkpoints = dict(checkpoints or {})
     missing = tuple(sorted(need - set(checkpoints)))
@@ -272,15 +304,23 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
     for row in rows:
         if ROWS[row] is not None:
             results[row] = run_row(dataset, files, outputs, row, checkpoints, gt, refine_conf, build_conf,
-                                   virtual_conf)
+                                   virtual_conf, overwrite)
     if gt is not None:
         table = evaluate.markdown_table({r: v for r, v in results.items() if v is not None})
-        (outputs / "ablation.md").write_text(table + "\n")
+        record = provenance.guard(outputs / "ablation.md", "ablation_table", {"gt": provenance.file_identity(gt)},
+                                  overwrite=overwrite, what="ablation table")
+        provenance.write_text(outputs / "ablation.md", table + "\n", record)
         print(table)
     if {"VA (RenderNet)", "VA + PR (full RenderNet)"} & set(rows):  # Fig. 4 of the paper, from the VA row's folder
         from hloc_rendernet import figures
         try:
-            figures.main(dataset_dir, row_dir(outputs, "VA (RenderNet)"), outputs / "fig4.png", dataset=dataset)
+            fig = outputs / "fig4.png"
+            record = provenance.guard(fig, "figures", {"vdb": str(row_dir(outputs, "VA (RenderNet)"))},
+                                      overwrite=overwrite, what="figure")  # a user's fig4.png is never replaced
+            figures.main(dataset_dir, row_dir(outputs, "VA (RenderNet)"), fig, dataset=dataset)
+            provenance.write_record(fig, record)
+        except provenance.ProvenanceError:
+            raise
         except Exception as e:  # a by-product: never lose the table for it
             logger.warning("Fig. 4 not written (%s: %s).", type(e).__name__, e)
     return results
@@ -304,4 +344,4 @@ if __name__ == "__main__":
     run(args.dataset, args.outputs, args.gt, rows, ckpts,
         virtual_conf=vv.load_conf(args.virtual_conf) if args.virtual_conf else None,
         local=args.local, global_=args.global_, matcher=args.matcher, num_retrieved=args.num_retrieved,
-        resize_max=args.resize_max, backend=args.backend)
+        resize_max=args.resize_max, backend=args.backend, overwrite=args.overwrite)

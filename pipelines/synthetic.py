@@ -41,7 +41,7 @@ TRAIN = {
 
 
 def run(preset: str = "demo", seed: int = 0, outputs: Path | None = None, data: Path | None = None,
-        rows=rendernet.DEMO_ROWS, **inloc_kwargs) -> dict:
+        rows=rendernet.DEMO_ROWS, overwrite: bool = False, **inloc_kwargs) -> dict:
     """Generate (or reuse) the preset's dataset and run the rows of the ablation on it (the InLoc pipeline,
     then VA / PR); returns {row: evaluation}."""
     outputs = Path(outputs or f"outputs/{preset}-{seed}")
@@ -49,8 +49,8 @@ def run(preset: str = "demo", seed: int = 0, outputs: Path | None = None, data: 
     synthetic.main(data, preset=preset, seed=seed)
     settings = {**SETTINGS.get(preset, {}), **{k: v for k, v in inloc_kwargs.items() if v is not None}}
     if tuple(rows) == ("Baseline",):
-        return {"Baseline": inloc.run(data, outputs, **settings)}
-    return rendernet.run(data, outputs, rows=rows, train_overrides=TRAIN.get(preset), **settings)
+        return {"Baseline": inloc.run(data, outputs, overwrite=overwrite, **settings)}
+    return rendernet.run(data, outputs, rows=rows, train_overrides=TRAIN.get(preset), overwrite=overwrite, **settings)
 
 
 if __name__ == "__main__":
@@ -69,4 +69,5 @@ if __name__ == "__main__":
     rows = tuple(args.rows) if args.rows else tuple(rendernet.ROWS) if args.ablation else \
         ("Baseline",) if args.baseline_only else rendernet.DEMO_ROWS
     run(args.preset, args.seed, args.outputs, args.data, rows, local=args.local, global_=args.global_,
-        matcher=args.matcher, num_retrieved=args.num_retrieved, resize_max=args.resize_max, backend=args.backend)
+        matcher=args.matcher, num_retrieved=args.num_retrieved, resize_max=args.resize_max, backend=args.backend,
+        overwrite=args.overwrite)

@@ -50,7 +50,8 @@ def build_env(root, ds_dir) -> dict:
     qfeats = extract_features.main(extract_features.with_resize_max(conf, 320), ds_dir,
                                    feature_path=root / "query-feats.h5", image_list=query)
     with h5py.File(qfeats, "r") as src, h5py.File(feats, "a") as dst:
-        src.copy(src[query[0]], dst, name=query[0])
+        parent, base = query[0].rsplit("/", 1)
+        src.copy(src[query[0]], dst.require_group(parent), name=base)
     vlad = {"output": "global-feats", "model": {"name": "vlad", "num_words": 16, "kmeans_iters": 10, "pca_dim": 64}}
     extract_global.main(vlad, ds_dir, db_list=db, local_features=feats, global_path=clean / "global-feats.h5")
     gmodel = GlobalModel.load(clean / "global-feats-model.npz")

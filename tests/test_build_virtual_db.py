@@ -175,7 +175,7 @@ def test_projected_mode_descriptors_are_the_rendered_ones(env, tmp_path):
         assert np.array_equal(g["descriptors"][()], out["descriptors"].numpy().astype(np.float16))
         assert np.array_equal(g["keypoints"][()], out["keypoints"].numpy().astype(np.float16))
     # the same files cannot silently mix modes
-    with pytest.raises(ValueError, match="mode 'projected'"):
+    with pytest.raises(ValueError, match="conf.mode was projected, now rendernet"):
         B.main(None, feats, glob, env["ckpt"], tmp_path / "out", dataset=env["dataset"], views=[view],
                conf={"validate": False})
     # the teacher variant of the global descriptor needs no checkpoint and lands in the real space

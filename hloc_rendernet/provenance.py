@@ -126,14 +126,9 @@ def is_h5(path: Path) -> bool:
 
 
 def _read_h5_attr(path: Path) -> dict | None:
-    import h5py
-    try:
-        with h5py.File(str(path), "r") as fd:
-            raw = fd.attrs.get(H5_ATTR)
-    except OSError as e:
-        if "unable to lock file" in str(e):
-            raise OSError(f"{path} is open in another process; run one job per output folder at a time") from e
-        return None  # not an HDF5 file we can read: no record (a user's file)
+    from .io import open_h5
+    with open_h5(path, "r") as fd:  # an unreadable file: io.FormatError naming it (never touched either way)
+        raw = fd.attrs.get(H5_ATTR)
     if raw is None:
         return None
     return json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import logger
+from . import logger, provenance
 from .geometry import pose_error
 from .io import FormatError, read_poses
 
@@ -215,39 +215,48 @@ def read_json(path: Path) -> tuple[dict, dict[str, dict]]:
     return record or thresholds_record(LEGACY_THRESHOLDS), rows
 
 
-def write_json(path: Path, name: str, res: dict, thresholds=DEFAULT_THRESHOLDS) -> Path:
-    """Add or replace row ``name`` in an evaluation JSON file (other rows are kept), with its thresholds record;
-    an existing file of another shape, or scored at other thresholds, is refused (never mixed) and left as is."""
+def record(gt: Path | None, thresholds=DEFAULT_THRESHOLDS, floor_pattern: str = FLOOR_PATTERN) -> dict:
+    """The provenance record of an evaluation JSON (a sidecar): the ground truth's identity, the thresholds and
+    the floor pattern, not the rows (rows of several runs are merged into one file)."""
+    return provenance.make_record("evaluate", {"thresholds": thresholds_record(thresholds),
+                                               "floor_pattern": floor_pattern},
+                                  {"gt": provenance.file_identity(gt)})
+
+
+def write_json(path: Path, name: str, res: dict, thresholds=DEFAULT_THRESHOLDS, gt: Path | None = None,
+               overwrite: bool = False) -> Path:
+    """Add or replace row ``name`` in an evaluation JSON file (other rows are kept), with its thresholds record.
+
+    Only into a file of ours with the same record (:func:`record`: the same ground truth and thresholds): another
+    record is refused unless overwrite (which starts a new file), a file without our record always; a file of
+    ours of another shape is refused and left as is. Rows scored at other thresholds are never mixed."""
     path = Path(path)
     if name == THRESHOLDS_KEY:
         raise ValueError(f"{THRESHOLDS_KEY!r} cannot be a row name: the evaluation file's record of its "
                          "thresholds has that key")
-    record = thresholds_record(thresholds)
+    trec, rec = thresholds_record(thresholds), record(gt, thresholds)
     rows = {}
-    if path.exists():
+    if provenance.prepare(path, rec, overwrite, "evaluation file") == "reuse":
         try:
             old, rows = read_json(path)
         except FormatError as e:
             raise FormatError(f"{e}; not overwriting it") from None
-        if rows and (old["name"], old["values"]) != (record["name"], record["values"]):
+        if rows and (old["name"], old["values"]) != (trec["name"], trec["values"]):
             raise ValueError(f"{path} holds rows scored at {thresholds_text(old['values'])}, this row at "
-                             f"{thresholds_text(record['values'])}: one file never mixes the two. Evaluate "
+                             f"{thresholds_text(trec['values'])}: one file never mixes the two. Evaluate "
                              f"with thresholds {old['name']!r} (--thresholds {old['name']}), or write to "
                              "another file (--json) or outputs folder")
     rows[name] = to_json_row(res)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")  # replaced in one step: a kill never leaves half a file
-    tmp.write_text(json.dumps({THRESHOLDS_KEY: record, **rows}, indent=2))
-    os.replace(tmp, path)
+    provenance.write_text(path, json.dumps({THRESHOLDS_KEY: trec, **rows}, indent=2), rec)
     return path
 
 
 def main(results: Path, gt: Path, name: str = "Baseline", json_path: Path | None = None,
-         thresholds=DEFAULT_THRESHOLDS, strict: bool = False) -> dict:
+         thresholds=DEFAULT_THRESHOLDS, strict: bool = False, overwrite: bool = False) -> dict:
     """Evaluate, print the markdown table and the queries' coverage, optionally write the JSON row.
 
     Ground-truth queries without a result count as failures; results of queries the ground truth lacks are
-    not scored: a warning, a ValueError with ``strict``.
+    not scored: a warning, a ValueError with ``strict``. overwrite: see :func:`write_json`.
     """
     gt_poses = read_poses(gt)
     if not gt_poses:
@@ -269,7 +278,7 @@ def main(results: Path, gt: Path, name: str = "Baseline", json_path: Path | None
     print(f"Queries: {len(gt_poses)} in the ground truth, {len(poses)} in the results; {len(missing)} without a "
           f"result (failures), {len(unscored)} not in the ground truth (not scored).")
     if json_path is not None:
-        write_json(json_path, name, res, thresholds)
+        write_json(json_path, name, res, thresholds, gt, overwrite)
         logger.info("Wrote row %r to %s.", name, json_path)
     return res
 
@@ -285,5 +294,6 @@ if __name__ == "__main__":
                              "printed (0.25 m, 2°) / (0.5 m, 5°) / (5 m, 10°), Aachen's")
     parser.add_argument("--strict", action="store_true",
                         help="results of queries the ground truth lacks are an error (default: a warning)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an evaluation file of ours of another gt")
     args = parser.parse_args()
-    main(args.results, args.gt, args.name, args.json, args.thresholds, args.strict)
+    main(args.results, args.gt, args.name, args.json, args.thresholds, args.strict, args.overwrite)

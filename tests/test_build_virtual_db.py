@@ -45,7 +45,13 @@ def build_env(root, ds_dir) -> dict:
     clean = root / "clean"
     conf = extract_features.confs["xfeat"]
     feats = extract_features.main(conf, ds_dir, feature_path=clean / "feats.h5", image_list=db)
-    extract_features.main(extract_features.with_resize_max(conf, 320), ds_dir, feature_path=feats, image_list=query)
+    # the query at another resize: extracted apart (a features file holds one conf, its provenance record), then
+    # its group copied in (a test shortcut: the file's record names the database's conf)
+    qfeats = extract_features.main(extract_features.with_resize_max(conf, 320), ds_dir,
+                                   feature_path=root / "query-feats.h5", image_list=query)
+    with h5py.File(qfeats, "r") as src, h5py.File(feats, "a") as dst:
+        parent, base = query[0].rsplit("/", 1)
+        src.copy(src[query[0]], dst.require_group(parent), name=base)
     vlad = {"output": "global-feats", "model": {"name": "vlad", "num_words": 16, "kmeans_iters": 10, "pca_dim": 64}}
     extract_global.main(vlad, ds_dir, db_list=db, local_features=feats, global_path=clean / "global-feats.h5")
     gmodel = GlobalModel.load(clean / "global-feats-model.npz")
@@ -169,7 +175,7 @@ def test_projected_mode_descriptors_are_the_rendered_ones(env, tmp_path):
         assert np.array_equal(g["descriptors"][()], out["descriptors"].numpy().astype(np.float16))
         assert np.array_equal(g["keypoints"][()], out["keypoints"].numpy().astype(np.float16))
     # the same files cannot silently mix modes
-    with pytest.raises(ValueError, match="mode 'projected'"):
+    with pytest.raises(ValueError, match="conf.mode was projected, now rendernet"):
         B.main(None, feats, glob, env["ckpt"], tmp_path / "out", dataset=env["dataset"], views=[view],
                conf={"validate": False})
     # the teacher variant of the global descriptor needs no checkpoint and lands in the real space

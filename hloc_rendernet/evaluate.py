@@ -236,7 +236,8 @@ def write_json(path: Path, name: str, res: dict, thresholds=DEFAULT_THRESHOLDS, 
                          "thresholds has that key")
     trec, rec = thresholds_record(thresholds), record(gt, thresholds)
     rows = {}
-    if provenance.prepare(path, rec, overwrite, "evaluation file") == "reuse":
+    if path.exists():
+        provenance.check_owned(path, "evaluate", "evaluation file")  # a file not ours is never read into ours
         try:
             old, rows = read_json(path)
         except FormatError as e:
@@ -246,6 +247,8 @@ def write_json(path: Path, name: str, res: dict, thresholds=DEFAULT_THRESHOLDS, 
                              f"{thresholds_text(trec['values'])}: one file never mixes the two. Evaluate "
                              f"with thresholds {old['name']!r} (--thresholds {old['name']}), or write to "
                              "another file (--json) or outputs folder")
+    if provenance.prepare(path, rec, overwrite, "evaluation file") == "new":
+        rows = {}  # absent, or ours of another ground truth replaced under overwrite
     rows[name] = to_json_row(res)
     provenance.write_text(path, json.dumps({THRESHOLDS_KEY: trec, **rows}, indent=2), rec)
     return path

@@ -15,7 +15,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from hloc_rendernet import evaluate, figures, io
+from hloc_rendernet import evaluate, figures, io, provenance
 from hloc_rendernet.geometry import look_at_rotation, pose_matrix
 from hloc_rendernet.rendernet import load_checkpoint
 from hloc_rendernet.teachers.xfeat import load_xfeat_state_dict
@@ -199,6 +199,9 @@ def _res():
 def test_an_eval_json_of_the_wrong_shape_is_a_clear_error_and_left_untouched(tmp_path, content, what):
     path = tmp_path / "eval.json"
     path.write_text(content)
+    with pytest.raises(provenance.ProvenanceError, match=r"eval.json exists but has no hloc_rendernet provenance"):
+        evaluate.write_json(path, "VA", _res())  # not ours: never touched, whatever its shape
+    provenance.write_record(path, evaluate.record(None))  # ours, but of the wrong shape (edited and re-recorded)
     with pytest.raises(io.FormatError, match=rf"eval.json.*{what}.*not overwriting it"):
         evaluate.write_json(path, "VA", _res())
     with pytest.raises(io.FormatError, match=rf"eval.json.*{what}"):
@@ -229,14 +232,13 @@ def test_rows_at_other_thresholds_are_never_merged(tmp_path):
                                          r"row at the paper's \(Aachen's\) thresholds.*--thresholds inloc"):
         evaluate.write_json(path, "VA", paper, thresholds="paper")
     assert path.read_text() == before
-    # a file written before the record existed was scored at the paper's (the only set then): merged as such
+    # a file written before either record existed was scored at the paper's (the only set then): read as such,
+    # but never written into (no provenance record: not provably ours)
     legacy = tmp_path / "legacy.json"
     legacy.write_text(json.dumps({"Baseline": evaluate.to_json_row(paper)}))
-    with pytest.raises(ValueError, match="holds rows scored at the paper's"):
-        evaluate.write_json(legacy, "VA", _res())
-    evaluate.write_json(legacy, "VA", paper, thresholds="paper")
-    data = json.loads(legacy.read_text())
-    assert data["thresholds"]["name"] == "paper" and set(data) == {"thresholds", "Baseline", "VA"}
+    assert evaluate.read_json(legacy)[0]["name"] == "paper"
+    with pytest.raises(provenance.ProvenanceError, match="legacy.json exists but has no hloc_rendernet provenance"):
+        evaluate.write_json(legacy, "VA", paper, thresholds="paper")
 
 
 def test_inlocs_thresholds_by_default_and_the_papers_on_request(tmp_path, capsys):

@@ -108,7 +108,7 @@ def test_case5_6_user_files_never_touched(small, tmp_path):
     ours = tmp_path / "ours.json"
     evaluate.write_json(ours, "A", res)
     evaluate.write_json(ours, "B", res)
-    assert set(json.loads(ours.read_text())) == {"A", "B"}
+    assert set(json.loads(ours.read_text())) == {"thresholds", "A", "B"}
 
 
 def test_derived_entry_and_ancestors(tmp_path):

@@ -394,7 +394,17 @@ if __name__ == "__main__":
     parser.add_argument("--no_speed", action="store_true")
     parser.add_argument("--no_memory", action="store_true")
     parser.add_argument("--no_cuda", action="store_true")
+    parser.add_argument("--json", type=Path, help="write the rows (seconds), their medians and the builds here")
     args = parser.parse_args()
-    main(args.run, args.data or args.run / "dataset", args.global_name, args.checkpoint,
-         [parse_size(s) for s in args.sizes], args.threads, args.views, args.reps, args.memory_views, args.seed,
-         args.workdir, args.inloc_views, not args.no_speed, not args.no_memory, not args.no_cuda, args.build_threads)
+    rows, mem = main(args.run, args.data or args.run / "dataset", args.global_name, args.checkpoint,
+                     [parse_size(s) for s in args.sizes], args.threads, args.views, args.reps, args.memory_views,
+                     args.seed, args.workdir, args.inloc_views, not args.no_speed, not args.no_memory,
+                     not args.no_cuda, args.build_threads)
+    if args.json:
+        for r in rows:  # medians beside the samples; the extrapolation as printed
+            r["median_s"] = {k: stats(r[k])[0] for k in ("render", "forward", "sampling", "total",
+                                                          "render_forward", "teacher")}
+            r["inloc_minutes"] = r["median_s"]["total"] * args.inloc_views / 60
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"speed": rows, "memory": mem, "inloc_views": args.inloc_views,
+                                         "torch": torch.__version__, "cuda": torch.cuda.is_available()}, indent=1))

@@ -563,6 +563,33 @@ def render_image_loss(pred: dict, batch: dict, conf: dict, teacher=None) -> dict
     return {"total": total, **out}
 
 
+def forward_losses(model, batch: dict, conf: dict, use_amp: bool, render_image_teacher=None,
+                   amp_dtype: torch.dtype = torch.float16) -> dict:
+    """The model's losses on a batch (:func:`distillation_loss`, or :func:`render_image_loss` when
+    ``render_image_teacher`` is given), the forward under ``torch.autocast`` (``amp_dtype``) when ``use_amp``."""
+    device_type = next(model.parameters()).device.type
+    with torch.autocast(device_type, dtype=amp_dtype, enabled=use_amp):
+        pred = model(batch)
+        if render_image_teacher is not None:  # the teacher runs on the synthesised image: inside autocast too
+            return render_image_loss(pred, batch, conf["loss"], render_image_teacher)
+    return distillation_loss(pred, batch, conf["loss"])
+
+
+def train_step(model, opt, scaler, batch: dict, conf: dict, use_amp: bool, render_image_teacher=None,
+               amp_dtype: torch.dtype = torch.float16) -> dict:
+    """One optimisation step of :func:`train_stage` (also what bench/bench_train.py times): the losses
+    (:func:`forward_losses`), the GradScaler-scaled backward, gradient clipping (``train.grad_clip``), the step."""
+    losses = forward_losses(model, batch, conf, use_amp, render_image_teacher, amp_dtype)
+    opt.zero_grad(set_to_none=True)
+    scaler.scale(losses["total"]).backward()
+    if conf["train"]["grad_clip"]:
+        scaler.unscale_(opt)
+        torch.nn.utils.clip_grad_norm_(_trainable(model), float(conf["train"]["grad_clip"]))
+    scaler.step(opt)
+    scaler.update()
+    return losses
+
+
 def _architecture(conf: dict) -> str:
     arch = (conf.get("model") or {}).get("architecture", "rendernet")
     if arch not in ("rendernet", "render_image"):
@@ -838,11 +865,7 @@ def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: 
         return [int(t) for t in tg], [sample_sources(brng, cand["train"][int(t)], sc["num_sources"]) for t in tg]
 
     def forward(batch):
-        with torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
-            pred = model(batch)
-            if render_image:  # the teacher runs on the synthesised image: inside autocast too
-                return render_image_loss(pred, batch, conf["loss"], local_teacher)
-        return distillation_loss(pred, batch, conf["loss"])
+        return forward_losses(model, batch, conf, use_amp, local_teacher if render_image else None)
 
     @torch.no_grad()
     def validate():
@@ -873,14 +896,7 @@ def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: 
         epoch, b = divmod(step, steps_per_epoch)
         targets, sources = batch_of(epoch, b)
         batch = make_batch(frames, targets, sources, conf["render"], conf["loss"]["max_keypoints"])
-        losses = forward(batch)
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(losses["total"]).backward()
-        if conf["train"]["grad_clip"]:
-            scaler.unscale_(opt)
-            torch.nn.utils.clip_grad_norm_(_trainable(model), float(conf["train"]["grad_clip"]))
-        scaler.step(opt)
-        scaler.update()
+        losses = train_step(model, opt, scaler, batch, conf, use_amp, local_teacher if render_image else None)
         step += 1
         losses = {k: float(v.detach()) for k, v in losses.items()}
         for key, v in losses.items():

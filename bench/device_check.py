@@ -10,7 +10,8 @@ mark or a module's ``pytestmark`` mentioning ``cuda``), found by reading tests/t
 from pytest's JUnit XML. ``build`` runs ``python -m hloc_rendernet.build_virtual_db`` in a child process on the
 files of ``--workdir`` (copies of the database's, see device_check.sh) with ``--max_views``: wall time, peak RSS,
 the report's seconds per view, and the extrapolation to InLoc's 5,556 views against the paper-scale target
-(10 minutes on one GPU). ``assemble`` folds the sections' ``NAME.meta`` and ``NAME.json`` into the output.
+(10 minutes on one GPU); stopped 20 s before the section's limit, it reports the views written by then
+(``partial``, seconds per view = wall / views: an upper bound). ``assemble`` folds the sections' ``NAME.meta`` and ``NAME.json`` into the output.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import sys
 import time
 import xml.etree.ElementTree as ET
 from datetime import datetime, timezone
+from importlib import metadata
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,12 +66,11 @@ def environment(threads: int | None = None) -> dict:
         env["nvidia_smi"] = smi
     else:
         env["device"] = "cpu"
-    for pkg in ("kornia", "pycolmap", "h5py", "numpy", "hloc"):
-        try:
-            mod = __import__(pkg)
-            env[f"{pkg}_version"] = getattr(mod, "__version__", "?")
-        except Exception as e:  # noqa: BLE001 - recorded, not fatal
-            env[f"{pkg}_version"] = f"not importable: {type(e).__name__}"
+    for pkg in ("kornia", "pycolmap", "h5py", "numpy", "opencv-python", "opencv-python-headless", "hloc"):
+        try:  # the installed distributions' versions, without importing them
+            env[f"{pkg}_version"] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            env[f"{pkg}_version"] = None
     return env
 
 
@@ -140,24 +141,48 @@ def build(dataset: Path, workdir: Path, checkpoint: Path, views: int, inloc_view
            "--checkpoint", str(checkpoint), "--outputs", str(out), "--virtual_conf", str(workdir / "virtual_views.yaml"),
            "--no_validate", "--max_views", str(views)]
     print("+", " ".join(cmd), flush=True)
+    # stop the build before the section's limit (device_check.sh exports it) and report the views it wrote
+    limit = float(os.environ.get("DEVICE_CHECK_LIMIT") or 0) - 20
     t = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=ROOT)
-    _, status, usage = os.wait4(proc.pid, 0)
+    partial = False
+    while True:
+        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+        if pid:
+            break
+        if limit > 0 and time.perf_counter() - t > limit:
+            proc.terminate()
+            _, status, usage = os.wait4(proc.pid, 0)
+            partial = True
+            break
+        time.sleep(0.2)
     wall = time.perf_counter() - t
     rc = os.waitstatus_to_exitcode(status)
-    if rc != 0:
-        raise RuntimeError(f"build_virtual_db exited with {rc}")
-    report = json.loads((out / "virtual-db-report.json").read_text())
+    import h5py  # (not hloc_rendernet.io: this process stays light, without torch)
+
+    def list_h5_names(path):  # the virtual views' groups (nested under virtual/...)
+        names = []
+        with h5py.File(path, "r") as fd:
+            fd.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Group) and "points3d" in o else None)
+        return names
+
+    geometry = out / "virtual-geometry.h5"
+    if partial:
+        print(f"build: stopped after {wall:.0f} s (the section's limit); counting the views written", flush=True)
+        names = list_h5_names(geometry) if geometry.exists() else []
+        report = {"total": None, "written": len(names), "seconds_per_view": wall / len(names) if names else None}
+    else:
+        if rc != 0:
+            raise RuntimeError(f"build_virtual_db exited with {rc}")
+        report = json.loads((out / "virtual-db-report.json").read_text())
     written, spv = int(report["written"]), report.get("seconds_per_view")
     if not written or spv is None:
         raise RuntimeError(f"build_virtual_db wrote no view ({out / 'virtual-db-report.json'}: {report})")
-    import h5py
-    from hloc_rendernet.io import list_h5_names
-    with h5py.File(out / "virtual-geometry.h5", "r") as fd:
-        camera = fd[list_h5_names(out / "virtual-geometry.h5")[0]]["camera"]
+    with h5py.File(geometry, "r") as fd:
+        camera = fd[list_h5_names(geometry)[0]]["camera"]
         size = [int(camera.attrs["width"]), int(camera.attrs["height"])]
     wall_per_view = wall / written
-    res = {"views_requested": views, "sampled": report["total"], "written": written,
+    res = {"views_requested": views, "sampled": report["total"], "written": written, "partial": partial,
            "skipped_few_keypoints": len(report.get("skipped_few_keypoints") or []), "validated": False,
            "image_size": size, "seconds_per_view": spv, "build_loop_seconds": spv * written, "wall_s": wall,
            "wall_per_view": wall_per_view, "peak_rss_mb": usage.ru_maxrss / 1024, "inloc_views": inloc_views,

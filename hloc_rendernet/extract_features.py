@@ -5,6 +5,32 @@ image's pixels (hloc convention; ``keypoints.attrs['uncertainty']``), ``descript
 ``scores`` (N,), ``image_size`` (2,) = (width, height) int64, and, with a dense conf,
 ``dense_descriptors`` (64, H'/8, W'/8) of the resized image. With ``as_half`` every float32 array is
 stored as float16, as hloc does.
+
+**Reduced JPEG decoding** (preprocessing ``reduced_decode``, on by default): a JPEG that the conf
+downscales is decoded by libjpeg at 1/f of its size (``cv2.IMREAD_REDUCED_*``, the scaled IDCT), f the
+largest of 8, 4, 2 that leaves the decoded image at least ``reduced_decode_margin`` (default 3) times the
+target size on both sides, then resized exactly to the same target size as without it (INTER_AREA, only
+ever downscaling). A 4032 x 3024 query resized to 640 x 480 or 480 x 360 is decoded at 2016 x 1512
+(f = 2), to 320 x 240 at 1008 x 756 (f = 4): read + resize cost 4-10x less (a 12 MP decode, and the float
+copy the exact resize works on, are most of a query's extraction).
+It is not exact, and we chose it over an exact path because there is no faster exact one: OpenCV already
+decodes with libjpeg-turbo, and PIL's ``draft`` mode is the same scaled IDCT. The scaled IDCT is a box
+filter aligned to the 8 x 8 blocks, so the resized image differs by a few grey levels and some of XFeat's
+keypoints move or cross the detection threshold. The margin bounds that. Measured on the synthetic
+queries (tiny and demo presets, resize_max 320-640): with margin 3 (decoded / target >= 3.15 there),
+94-98 % of the keypoints keep a counterpart within 1 px of the resized image, and matched descriptors
+have a cosine >= 0.9998. That is fewer moved keypoints than rounding the exact resize to whole grey
+levels causes (89-96 % within 1 px). Margin 2 (ratio ~2.1 at 480) keeps 87-94 %, and margin 1 (the largest
+f that only downscales; ratio 1.05 at 480) 76-94 %. tests/test_fast_decode.py holds the tolerance.
+The original size (``image_size``, and the scale of the keypoints back to the original pixels) is read from
+the JPEG header (PIL parses only the header), never derived from the reduced image (libjpeg rounds its
+sides up). EXIF orientation is ignored on both paths (``IMREAD_IGNORE_ORIENTATION``, as hloc), so the
+header's stored size is the decoded one. PNGs, images the conf does not downscale, and a reduction of 1
+(small database cutouts; 1600 x 1200 cutouts at resize_max >= 267; a 4032 x 3024 image at resize_max
+1024) take the exact path unchanged; ``reduced_decode: False`` takes it everywhere. hloc's own
+``extract_features`` ignores both keys (it merges preprocessing into its defaults and reads only the keys it
+knows), so the hloc backend always decodes exactly: its query features differ from ours by the tolerance
+above unless ``reduced_decode`` is off.
 """
 
 from __future__ import annotations
@@ -20,6 +46,7 @@ from typing import Iterable, Iterator
 
 import cv2
 import numpy as np
+import PIL.Image
 import torch
 from tqdm import tqdm
 
@@ -55,7 +82,16 @@ DEFAULT_PREPROCESSING = {
     "resize_max": None,
     "resize_force": False,
     "interpolation": "cv2_area",
+    # decode a JPEG the resize downscales at 1/2, 1/4 or 1/8 first, still >= margin x the target on both
+    # sides (see the module docstring); False: the exact path everywhere
+    "reduced_decode": True,
+    "reduced_decode_margin": 3.0,
 }
+
+# cv2.imread flags of a decode at 1/f: {(grayscale, f): flag}
+REDUCED_FLAGS = {(False, 2): cv2.IMREAD_REDUCED_COLOR_2, (False, 4): cv2.IMREAD_REDUCED_COLOR_4,
+                 (False, 8): cv2.IMREAD_REDUCED_COLOR_8, (True, 2): cv2.IMREAD_REDUCED_GRAYSCALE_2,
+                 (True, 4): cv2.IMREAD_REDUCED_GRAYSCALE_4, (True, 8): cv2.IMREAD_REDUCED_GRAYSCALE_8}
 
 
 def parse_image_list(image_list) -> list[str]:
@@ -97,9 +133,18 @@ def image_names(image_dir: Path, image_list=None, globs=DEFAULT_PREPROCESSING["g
     return names
 
 
-def read_image(path: Path, grayscale: bool = False) -> np.ndarray:
-    """Image (H, W, 3) RGB or (H, W) uint8, EXIF orientation ignored (as hloc)."""
-    mode = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
+def read_image(path: Path, grayscale: bool = False, reduction: int = 1) -> np.ndarray:
+    """Image (H, W, 3) RGB or (H, W) uint8, EXIF orientation ignored (as hloc).
+
+    reduction: 2, 4 or 8 decodes a JPEG at (ceil(H / f), ceil(W / f)) with libjpeg's scaled IDCT
+    (other formats are decoded fully and resized by OpenCV); 1 decodes it fully.
+    """
+    if reduction == 1:
+        mode = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
+    elif (grayscale, reduction) in REDUCED_FLAGS:
+        mode = REDUCED_FLAGS[grayscale, reduction]
+    else:
+        raise ValueError(f"Cannot decode {path} at 1/{reduction}: the reduction is 1, 2, 4 or 8")
     image = cv2.imread(str(path), mode | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None:
         if not Path(path).is_file():
@@ -119,14 +164,56 @@ def resize_image(image: np.ndarray, size: tuple[int, int], interp: str = "cv2_ar
     return cv2.resize(image, size, interpolation=flag)
 
 
-def load_image(path: Path, preprocessing: dict) -> dict:
-    """``image`` (C, H, W) float32 in [0, 1], resized as the conf says, and ``original_size`` (w, h) int64."""
-    conf = {**DEFAULT_PREPROCESSING, **preprocessing}
-    image = read_image(path, conf["grayscale"]).astype(np.float32)
-    size = image.shape[:2][::-1]
+def jpeg_size(path: Path) -> tuple[int, int] | None:
+    """(w, h) of a JPEG as stored (EXIF orientation ignored), read from its header only; None if it is no JPEG."""
+    try:
+        with PIL.Image.open(path) as image:  # lazy: parses the header, decodes nothing
+            return tuple(image.size) if image.format in ("JPEG", "MPO") else None  # MPO: phones' multi-frame JPEG
+    except (OSError, ValueError):  # unreadable or unknown here: read_image says what is wrong
+        return None
+
+
+def resized_size(size: tuple[int, int], conf: dict) -> tuple[int, int] | None:
+    """(w, h) an image of size (w, h) is resized to by the preprocessing conf, None if it is not resized."""
     if conf["resize_max"] and (conf["resize_force"] or max(size) > conf["resize_max"]):
         scale = conf["resize_max"] / max(size)
-        image = resize_image(image, tuple(int(round(x * scale)) for x in size), conf["interpolation"])
+        return tuple(int(round(x * scale)) for x in size)
+    return None
+
+
+def reduction_factor(size: tuple[int, int], target: tuple[int, int], margin: float = 1.0) -> int:
+    """The largest f of 8, 4, 2, 1 whose decode (at least size // f) is still >= margin * target on both sides
+    (1 where even f = 2 is not)."""
+    if margin < 1:
+        raise ValueError(f"reduced_decode_margin must be >= 1 (the decode is never smaller than the target), "
+                         f"got {margin}")
+    return next((f for f in (8, 4, 2) if all(s // f >= margin * t for s, t in zip(size, target))), 1)
+
+
+def load_image(path: Path, preprocessing: dict) -> dict:
+    """``image`` (C, H, W) float32 in [0, 1], resized as the conf says, and ``original_size`` (w, h) int64.
+
+    With ``reduced_decode``, a JPEG the conf downscales is decoded at 1/f first (module docstring).
+    """
+    conf = {**DEFAULT_PREPROCESSING, **preprocessing}
+    image = None
+    if conf["reduced_decode"] and conf["resize_max"]:
+        size = jpeg_size(path)
+        target = None if size is None else resized_size(size, conf)
+        f = 1 if target is None else reduction_factor(size, target, conf["reduced_decode_margin"])
+        if f > 1:
+            image = read_image(path, conf["grayscale"], f)
+            if image.shape[:2] != (-(-size[1] // f), -(-size[0] // f)):  # header and decoder disagree
+                logger.debug("%s: decoded at 1/%d as %s, not as its header's %s says: read fully.",
+                             path, f, image.shape[:2][::-1], size)
+                image = None
+    if image is None:  # the exact path
+        image = read_image(path, conf["grayscale"])
+        size = image.shape[:2][::-1]
+    image = image.astype(np.float32)
+    target = resized_size(size, conf)
+    if target is not None:
+        image = resize_image(image, target, conf["interpolation"])
     image = image[None] if conf["grayscale"] else image.transpose(2, 0, 1)
     return {"image": np.ascontiguousarray(image) / 255.0, "original_size": np.array(size, dtype=np.int64)}
 

@@ -15,7 +15,7 @@ import pycolmap
 import pytest
 import torch
 
-from hloc_rendernet import hloc_plugin, io, localize
+from hloc_rendernet import extract_features, hloc_plugin, io, localize
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.geometry import pose_error
 from pipelines import inloc as inloc_pipeline
@@ -132,11 +132,14 @@ def tiny(tiny_dataset_of):
 
 @pytest.fixture(scope="module")
 def runs(hloc, tiny, tmp_path_factory, one_torch_thread):
-    """The baseline pipeline on both backends: {backend: outputs dir}."""
+    """The baseline pipeline on both backends: {backend: outputs dir}. Ours decodes exactly, as hloc does (our
+    default reduced JPEG decoding, which hloc lacks, is tested against the exact path in test_fast_decode)."""
     out = {}
-    for backend in ("own", "hloc"):
-        out[backend] = tmp_path_factory.mktemp(f"out-{backend}")
-        inloc_pipeline.run(tiny, out[backend], backend=backend, **SETTINGS)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(extract_features.DEFAULT_PREPROCESSING, "reduced_decode", False)
+        for backend in ("own", "hloc"):
+            out[backend] = tmp_path_factory.mktemp(f"out-{backend}")
+            inloc_pipeline.run(tiny, out[backend], backend=backend, **SETTINGS)
     return out
 
 

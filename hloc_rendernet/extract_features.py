@@ -8,8 +8,8 @@ stored as float16, as hloc does.
 
 **Reduced JPEG decoding** (preprocessing ``reduced_decode``, on by default): a JPEG that the conf
 downscales is decoded by libjpeg at 1/f of its size (``cv2.IMREAD_REDUCED_*``, the scaled IDCT), f the
-largest of 8, 4, 2 that leaves the decoded image at least ``reduced_decode_margin`` (default 3) times the
-target size on both sides, then resized exactly to the same target size as without it (INTER_AREA, only
+largest of 8, 4, 2 that divides both sides (so that the decoded pixels tile the image exactly) and leaves
+the decoded image at least ``reduced_decode_margin`` (default 3) times the target size on both sides, then resized exactly to the same target size as without it (INTER_AREA, only
 ever downscaling). A 4032 x 3024 query resized to 640 x 480 or 480 x 360 is decoded at 2016 x 1512
 (f = 2), to 320 x 240 at 1008 x 756 (f = 4): read + resize cost 4-10x less (a 12 MP decode, and the float
 copy the exact resize works on, are most of a query's extraction).
@@ -23,8 +23,7 @@ have a cosine >= 0.9998. That is fewer moved keypoints than rounding the exact r
 levels causes (89-96 % within 1 px). Margin 2 (ratio ~2.1 at 480) keeps 87-94 %, and margin 1 (the largest
 f that only downscales; ratio 1.05 at 480) 76-94 %. tests/test_fast_decode.py holds the tolerance.
 The original size (``image_size``, and the scale of the keypoints back to the original pixels) is read from
-the JPEG header (PIL parses only the header), never derived from the reduced image (libjpeg rounds its
-sides up). EXIF orientation is ignored on both paths (``IMREAD_IGNORE_ORIENTATION``, as hloc), so the
+the JPEG header (PIL parses only the header), not derived from the reduced decode. EXIF orientation is ignored on both paths (``IMREAD_IGNORE_ORIENTATION``, as hloc), so the
 header's stored size is the decoded one. PNGs, images the conf does not downscale, and a reduction of 1
 (small database cutouts; 1600 x 1200 cutouts at resize_max >= 267; a 4032 x 3024 image at resize_max
 1024) take the exact path unchanged; ``reduced_decode: False`` takes it everywhere. hloc's own
@@ -169,8 +168,8 @@ def jpeg_size(path: Path) -> tuple[int, int] | None:
     try:
         with PIL.Image.open(path) as image:  # lazy: parses the header, decodes nothing
             return tuple(image.size) if image.format in ("JPEG", "MPO") else None  # MPO: phones' multi-frame JPEG
-    except (OSError, ValueError):  # unreadable or unknown here: read_image says what is wrong
-        return None
+    except (OSError, ValueError, PIL.Image.DecompressionBombError):  # read_image says what is wrong, or
+        return None                                                 # decodes a huge one fully, as before
 
 
 def resized_size(size: tuple[int, int], conf: dict) -> tuple[int, int] | None:
@@ -182,12 +181,14 @@ def resized_size(size: tuple[int, int], conf: dict) -> tuple[int, int] | None:
 
 
 def reduction_factor(size: tuple[int, int], target: tuple[int, int], margin: float = 1.0) -> int:
-    """The largest f of 8, 4, 2, 1 whose decode (at least size // f) is still >= margin * target on both sides
-    (1 where even f = 2 is not)."""
+    """The largest f of 8, 4, 2, 1 that divides both sides of size (w, h) and leaves the decode (size / f)
+    >= margin * target on both sides (1 where no f > 1 does)."""
     if margin < 1:
         raise ValueError(f"reduced_decode_margin must be >= 1 (the decode is never smaller than the target), "
                          f"got {margin}")
-    return next((f for f in (8, 4, 2) if all(s // f >= margin * t for s, t in zip(size, target))), 1)
+    # f must divide the sides: libjpeg pads a partial last block, and the decode of ceil(w / f) pixels would
+    # span (up to f - 1) pixels more than the image, which the resize to the target would squeeze in
+    return next((f for f in (8, 4, 2) if all(s % f == 0 and s // f >= margin * t for s, t in zip(size, target))), 1)
 
 
 def load_image(path: Path, preprocessing: dict) -> dict:

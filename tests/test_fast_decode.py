@@ -9,6 +9,7 @@ Matched descriptors' cosine >= 0.9998 everywhere. Rounding the exact resize to w
 keypoints (89-96 % within 1 px).
 """
 
+import cv2
 import h5py
 import numpy as np
 import pytest
@@ -43,25 +44,28 @@ def test_reduction_factor_leaves_the_margin():
     assert ef.reduction_factor((4032, 3024), (320, 240), margin=3) == 4
     assert ef.reduction_factor((4032, 3024), (1024, 768), margin=3) == 1  # the exact path
     assert ef.reduction_factor((4032, 3024), (504, 378), margin=1) == 8  # exactly the target
-    assert ef.reduction_factor((4031, 3023), (504, 378), margin=1) == 4  # 4031 // 8 < 504
+    assert ef.reduction_factor((4040, 3020), (500, 374), margin=1) == 4  # 8 does not divide 3020
+    assert ef.reduction_factor((1003, 757), (100, 75), margin=3) == 1  # odd sides: the exact path
     with pytest.raises(ValueError, match="margin must be >= 1"):
         ef.reduction_factor((4032, 3024), (640, 480), margin=0.5)
 
 
 def _jpeg(path, width, height, orientation=None):
+    """A smooth JPEG (random 40 x 30 colours upsampled, like the synthetic queries), with an EXIF orientation."""
     rng = np.random.default_rng(0)
-    smooth = np.kron(rng.integers(0, 256, (height // 8 + 1, width // 8 + 1, 3)), np.ones((8, 8, 1)))
+    smooth = cv2.resize(rng.integers(0, 256, (30, 40, 3)).astype(np.uint8), (width, height),
+                        interpolation=cv2.INTER_LINEAR)
     exif = Image.Exif()
     if orientation:
         exif[0x0112] = orientation
-    Image.fromarray(smooth[:height, :width].astype(np.uint8)).save(path, exif=exif, quality=92)
+    Image.fromarray(smooth).save(path, exif=exif, quality=92)
     return path
 
 
 @pytest.mark.parametrize("grayscale", [False, True])
 def test_sizes_and_orientation_are_the_exact_paths(tmp_path, grayscale):
-    """The stored (EXIF-ignored) size from the header, not the reduced decode's rounded-up one."""
-    for width, height, orientation in ((800, 600, 6), (1003, 757, None)):
+    """The stored (EXIF-ignored) size from the header, the same orientation and content (f = 2 here)."""
+    for width, height, orientation in ((800, 600, 6), (1000, 750, None)):
         path = _jpeg(tmp_path / f"{width}.jpg", width, height, orientation)
         pre = {"resize_max": 100, "grayscale": grayscale}
         exact, fast = ef.load_image(path, {**pre, **EXACT}), ef.load_image(path, pre)
@@ -70,7 +74,8 @@ def test_sizes_and_orientation_are_the_exact_paths(tmp_path, grayscale):
         assert fast["original_size"].tolist() == exact["original_size"].tolist() == [width, height]
         assert fast["original_size"].dtype == np.int64
         assert fast["image"].shape == exact["image"].shape == ((1 if grayscale else 3), round(100 * height / width), 100)
-        assert np.abs(fast["image"] - exact["image"]).mean() < 2 / 255  # same orientation, same content
+        diff = np.abs(fast["image"] - exact["image"])  # same orientation, same content
+        assert diff.mean() < 1 / 255 and diff.max() < 8 / 255 and np.abs(exact["image"][:, ::-1] - exact["image"]).mean() > 10 / 255
 
 
 def test_exact_path_where_no_reduction_applies(tmp_path):
@@ -78,8 +83,9 @@ def test_exact_path_where_no_reduction_applies(tmp_path):
     jpg = _jpeg(tmp_path / "a.jpg", 320, 240)
     png = tmp_path / "a.png"
     Image.open(jpg).save(png)
+    odd = _jpeg(tmp_path / "odd.jpg", 1003, 757)  # no f divides its sides
     for path, pre in ((png, {"resize_max": 80}), (jpg, {"resize_max": 320}), (jpg, {"resize_max": 200}),
-                      (jpg, {"resize_max": None})):
+                      (jpg, {"resize_max": None}), (odd, {"resize_max": 100})):
         exact, fast = ef.load_image(path, {**pre, **EXACT}), ef.load_image(path, pre)
         assert np.array_equal(exact["image"], fast["image"]), (path, pre)
         assert np.array_equal(exact["original_size"], fast["original_size"])

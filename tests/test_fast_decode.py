@@ -3,10 +3,11 @@ path, and XFeat's keypoints within the tolerance measured on the tiny preset's 4
 
 Measured with the default margin 3 (keypoints with a counterpart within 1 px of the resized image, both ways;
 resized images' max / mean abs difference in grey levels):
-- tiny seed 0, 4 queries: 94.1-98.0 % at resize_max 320 (f = 4; 2.1 / 0.14), 96.3-98.4 % at 640 (f = 2; 0.9 / 0.05);
-- demo seed 0, 20 queries: 94.1-97.8 % at 640 (f = 2; 1.5 / 0.08); 6 queries at 480 (f = 2): 95.0-97.8 %.
-Matched descriptors' cosine >= 0.9998 everywhere. Rounding the exact resize to whole grey levels moves more
-keypoints (89-96 % within 1 px).
+- tiny seed 0, 4 queries: 94.1-98.0 % at resize_max 320 (f = 4; 2.1 / 0.14), 97.1-97.5 % at 480 (f = 2; 0.8 / 0.04),
+  95.7-97.6 % at 640 (f = 2; 0.9 / 0.05);
+- demo seed 0, 20 queries: 94.5-98.2 % at 480 (f = 2; 1.2 / 0.06), 94.1-98.0 % at 640 (f = 2; 1.5 / 0.08).
+Matched descriptors' mean cosine >= 0.9999 per query. Rounding the exact resize to whole grey levels moves more
+keypoints (at least 89 %, on average 92-96 %, within 1 px).
 """
 
 import cv2
@@ -73,9 +74,11 @@ def test_sizes_and_orientation_are_the_exact_paths(tmp_path, grayscale):
                                                                                       **pre}), 3) == 2
         assert fast["original_size"].tolist() == exact["original_size"].tolist() == [width, height]
         assert fast["original_size"].dtype == np.int64
-        assert fast["image"].shape == exact["image"].shape == ((1 if grayscale else 3), round(100 * height / width), 100)
+        channels = 1 if grayscale else 3
+        assert fast["image"].shape == exact["image"].shape == (channels, round(100 * height / width), 100)
         diff = np.abs(fast["image"] - exact["image"])  # same orientation, same content
-        assert diff.mean() < 1 / 255 and diff.max() < 8 / 255 and np.abs(exact["image"][:, ::-1] - exact["image"]).mean() > 10 / 255
+        assert diff.mean() < 1 / 255 and diff.max() < 8 / 255
+        assert np.abs(exact["image"][:, ::-1] - exact["image"]).mean() > 10 / 255  # a flip would show
 
 
 def test_exact_path_where_no_reduction_applies(tmp_path):

@@ -2,13 +2,16 @@
 
 One group per ``names_to_pair(q, r)`` with ``matches0`` (N_q,) int16 (-1 = unmatched) and
 ``matching_scores0`` (N_q,) float16. A pair already stored in either order is skipped unless
-overwrite, and a pair listed in both orders is matched once.
+overwrite, and a pair listed in both orders is matched once. Pairs are matched query by query (the query's
+features read once) and written by a thread, one open of the matches file per query.
 """
 
 from __future__ import annotations
 
 import argparse
 import pprint
+import queue
+import threading
 from pathlib import Path
 
 import h5py
@@ -76,10 +79,83 @@ def _read(fd: h5py.File, name: str, i: int) -> dict:
     return data
 
 
+def group_by_query(pairs: list[tuple[str, str]]) -> dict[str, list[str]]:
+    """{query: its references}, queries and references in file order."""
+    groups: dict[str, list[str]] = {}
+    for q, r in pairs:
+        groups.setdefault(q, []).append(r)
+    return groups
+
+
+class MatchWriter:
+    """Writes each query's match groups from a thread (hloc's writer queue), so that matching goes on meanwhile.
+
+    The matches file is opened once per query, not once per pair, and closed between queries: a run killed
+    while the file is open leaves it unreadable (HDF5's consistency flags of libver='latest' files need
+    h5clear), so it is open only for the few milliseconds of a query's writes. An error in the thread is
+    raised again by the next ``put`` or by ``close``.
+    """
+
+    def __init__(self, match_path: Path, overwrite: bool, maxsize: int = 2):
+        self.match_path, self.overwrite = Path(match_path), overwrite
+        self.queue: queue.Queue = queue.Queue(maxsize)
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, name="match-writer", daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while (item := self.queue.get()) is not None:
+            if self.error is None:  # after an error, drain the queue so that put and close never block
+                try:
+                    self._write(*item)
+                except BaseException as e:  # noqa: B036 (raised again in the main thread)
+                    self.error = e
+
+    def _write(self, query: str, refs: list[str], outs: list[dict]):
+        with open_h5(self.match_path, "a", what="matches file") as fd:
+            for ref, out in zip(refs, outs):
+                if self.overwrite:  # a copy stored the other way round or under the old key would shadow it
+                    for key in (names_to_pair(ref, query), names_to_pair_old(query, ref),
+                                names_to_pair_old(ref, query)):
+                        if key in fd and key != names_to_pair(query, ref):
+                            del fd[key]
+                write_group(fd, names_to_pair(query, ref), out)
+
+    def check(self):
+        if self.error is not None:
+            raise self.error
+
+    def put(self, query: str, refs: list[str], outs: list[dict]):
+        while True:
+            self.check()
+            try:
+                return self.queue.put((query, refs, outs), timeout=0.1)
+            except queue.Full:
+                continue
+
+    def close(self):
+        self.queue.put(None)
+        self.thread.join()
+        self.check()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *_):
+        if exc_type is None:
+            self.close()
+        else:  # write what was matched, then let the main thread's error through
+            self.queue.put(None)
+            self.thread.join()
+
+
 @torch.no_grad()
 def match_from_paths(conf: dict, pairs_path: Path, match_path: Path, feature_path_q: Path,
                      feature_path_ref: Path, overwrite: bool = False) -> Path:
-    """Match every pair of pairs_path with the features of feature_path_q / feature_path_ref."""
+    """Match every pair of pairs_path with the features of feature_path_q / feature_path_ref.
+
+    Pairs are taken query by query: the query's features are read once for all its references, and a writer
+    thread stores each query's matches while the next query is matched."""
     logger.info(f"Matching local features with configuration:\n{pprint.pformat(conf)}")
     pairs = parse_pairs(pairs_path)
     if not pairs:
@@ -99,19 +175,23 @@ def match_from_paths(conf: dict, pairs_path: Path, match_path: Path, feature_pat
 
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model = get_model(conf["model"]["name"])(conf["model"]).eval().to(device)
-    with open_h5(feature_path_q, what="features file") as fq, open_h5(feature_path_ref, what="features file") as fr:
-        for q, r in tqdm(pairs, smoothing=0.1):
-            data = {k: v.to(device) for k, v in {**_read(fq, q, 0), **_read(fr, r, 1)}.items()}
-            pred = model(data)
-            out = {"matches0": pred["matches0"][0].cpu().short().numpy()}
-            if "matching_scores0" in pred:
-                out["matching_scores0"] = pred["matching_scores0"][0].cpu().half().numpy()
-            with open_h5(match_path, "a", what="matches file") as fd:
-                if overwrite:  # a copy stored the other way round or under the old key would shadow it
-                    for key in (names_to_pair(r, q), names_to_pair_old(q, r), names_to_pair_old(r, q)):
-                        if key in fd and key != names_to_pair(q, r):
-                            del fd[key]
-                write_group(fd, names_to_pair(q, r), out)
+    # One model call per pair. NearestNeighbor: a product of other shapes than the reference's (stacked views)
+    # may round differently, and its per-pair cost is the product and two passes over it, so stacking would save
+    # no work. LighterGlue: kornia's LightGlue takes a batch only of equal keypoint counts, and with point pruning
+    # (width_confidence > 0, our conf) it runs a batch's pairs one at a time anyway (LightGlue._forward_pairs).
+    with open_h5(feature_path_q, what="features file") as fq, open_h5(feature_path_ref, what="features file") as fr, \
+            MatchWriter(match_path, overwrite) as writer, tqdm(total=len(pairs), smoothing=0.1) as bar:
+        for q, refs in group_by_query(pairs).items():
+            data0 = {k: v.to(device) for k, v in _read(fq, q, 0).items()}
+            outs = []
+            for r in refs:
+                pred = model({**data0, **{k: v.to(device) for k, v in _read(fr, r, 1).items()}})
+                out = {"matches0": pred["matches0"][0].cpu().short().numpy()}
+                if "matching_scores0" in pred:
+                    out["matching_scores0"] = pred["matching_scores0"][0].cpu().half().numpy()
+                outs.append(out)
+                bar.update()
+            writer.put(q, refs, outs)
     logger.info("Finished exporting matches to %s.", match_path)
     return match_path
 

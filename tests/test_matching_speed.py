@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from hloc_rendernet import extract_features, extract_global, match_features, pairs_from_retrieval
+from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import names_to_pair, names_to_pair_old, open_h5, parse_pairs, write_group, write_pairs
 from hloc_rendernet.teachers import get_model
 from hloc_rendernet.teachers.matchers import NearestNeighbor, mutual_nearest
@@ -163,13 +164,16 @@ def test_nn_on_4096_keypoints_equals_reference():
 
 @pytest.fixture(scope="module")
 def tiny_files(tiny_dataset_of, tmp_path_factory):
+    """XFeat features of the tiny preset (a part of its database and 3 queries) and pairs retrieved by GeM."""
     root = tiny_dataset_of(0)
+    ds = InLocDataset(root)
+    db, queries = ds.database_names()[:16], ds.query_names()[:3]
     out = tmp_path_factory.mktemp("match-speed")
-    feats = extract_features.main(extract_features.confs["xfeat"], root, out)
-    glob = extract_global.main(extract_global.confs["gem"], root, out) if "gem" in extract_global.confs else None
-    if glob is None:
-        pytest.skip("no gem global conf")
-    pairs = pairs_from_retrieval.main(glob, out / "pairs.txt", 5, query_prefix="query/", db_prefix="database/")
+    feats = extract_features.main(extract_features.with_resize_max(extract_features.confs["xfeat"], 320), root, out,
+                                  image_list=db + queries)
+    glob = extract_global.main(extract_global.confs["gem"], root, out, db_list=db, query_list=queries,
+                               local_features=feats)
+    pairs = pairs_from_retrieval.main(glob, out / "pairs.txt", 5, query_list=queries, db_list=db)
     return root, feats, pairs, out
 
 

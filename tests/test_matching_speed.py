@@ -39,13 +39,17 @@ def frozen_nn(conf, d0, d1):
     if N0 == 0 or d1.shape[-1] == 0:
         return {"matches0": torch.full((B, N0), -1, dtype=torch.long), "matching_scores0": d0.new_zeros((B, N0))}
     sim = torch.einsum("bdn,bdm->bnm", F.normalize(d0.float(), dim=1), F.normalize(d1.float(), dim=1))
-    rt, dt = conf["ratio_threshold"], conf["distance_threshold"]
+    m0, s0 = reference(sim, conf["ratio_threshold"], conf["distance_threshold"], conf["do_mutual_check"])
+    return {"matches0": m0, "matching_scores0": torch.where(m0 >= 0, (s0 + 1) / 2, 0.0)}
+
+
+def reference(sim, rt, dt, mutual):
     m0, s0 = _nearest_frozen(sim, rt, dt)
-    if conf["do_mutual_check"]:
+    if mutual:
         m1, _ = _nearest_frozen(sim.transpose(1, 2), rt, dt)
         back = torch.gather(m1, 1, m0.clamp(min=0))
-        m0 = torch.where((m0 >= 0) & (back == torch.arange(N0)), m0, -1)
-    return {"matches0": m0, "matching_scores0": torch.where(m0 >= 0, (s0 + 1) / 2, 0.0)}
+        m0 = torch.where((m0 >= 0) & (back == torch.arange(sim.shape[1], device=sim.device)), m0, -1)
+    return m0, s0
 
 
 def frozen_match_from_paths(conf, pairs_path, match_path, features):
@@ -144,20 +148,37 @@ def test_mutual_nearest_leaves_sim_unchanged_and_takes_nan():
     mutual_nearest(sim, 0.8, None, True)
     assert torch.equal(sim, before)
     sim[4, 5] = float("nan")
-    m0, _ = mutual_nearest(sim, None, None, True)
-    ref = frozen_nn({}, torch.eye(2)[None], torch.eye(2)[None])  # noqa: F841 (reference runs for NaN)
-    m_ref, _ = _nearest_frozen(sim[None], None, None)
-    assert m0[4] == m_ref[0, 4] == 5 or m0[4] == -1
+    for rt, mutual in ((None, True), (0.8, False)):
+        m0, s0 = mutual_nearest(sim, rt, None, mutual)
+        r0, rs0 = reference(sim[None], rt, None, mutual)
+        assert torch.equal(m0, r0[0]) and torch.equal(s0.isnan(), rs0[0].isnan())
 
 
 def test_nn_on_4096_keypoints_equals_reference():
-    """The benchmark's shape: 4096 x 4096, 64-d, with some duplicated keypoints as projected views give."""
+    """4096 keypoints, 64-d (the benchmark's), against 1500 (a short last block), with duplicated keypoints as
+    projected views give and near copies."""
     g = torch.Generator().manual_seed(SEED)
-    d0, d1 = torch.randn(1, 64, 4096, generator=g), torch.randn(1, 64, 4096, generator=g)
+    d0, d1 = torch.randn(1, 64, 4096, generator=g), torch.randn(1, 64, 1500, generator=g)
     d1[..., 100:110] = d1[..., 90:100]
-    d1[..., 2000:2100] = d0[..., 2000:2100] + 0.3 * torch.randn(1, 64, 100, generator=g)
+    d1[..., 1000:1100] = d0[..., 2000:2100] + 0.3 * torch.randn(1, 64, 100, generator=g)
     for conf in ({"do_mutual_check": True}, {"ratio_threshold": 0.8}):
         assert_same(conf, d0, d1)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_nn_equals_reference_on_cuda():
+    """On the GPU too, ties included (topk of CUDA breaks ties its own way: the tied lines go to it as well)."""
+    g = torch.Generator().manual_seed(SEED)
+    d0, d1 = torch.randn(1, 64, 4096, generator=g), torch.randn(1, 64, 3000, generator=g)
+    d0[..., 7] = d0[..., 3]
+    d1[..., 100:110] = d1[..., 90:100]
+    d1[..., :50] = d0[..., :50]
+    for conf in CONFS:
+        new = NearestNeighbor(conf)({"descriptors0": d0.cuda(), "descriptors1": d1.cuda()})
+        sim = torch.einsum("bdn,bdm->bnm", F.normalize(d0.cuda(), dim=1), F.normalize(d1.cuda(), dim=1))
+        full = {**NearestNeighbor.default_conf, **conf}
+        m0, _ = reference(sim, full["ratio_threshold"], full["distance_threshold"], full["do_mutual_check"])
+        assert torch.equal(new["matches0"], m0), conf
 
 
 # ----------------------------------------------------------------------------- match_features on the tiny preset

@@ -1,7 +1,47 @@
-"""Shared test fixtures."""
+"""Shared test fixtures: the tiny dataset, the baseline on it and the build_virtual_db env, each built once a
+session. A test that writes into one of them works on a copy (:func:`copy_outputs`), so that no test depends on
+which ran before it."""
+
+import shutil
+from pathlib import Path
 
 import pytest
 import torch
+
+from hloc_rendernet.datasets import synthetic as S
+from hloc_rendernet.datasets.inloc import InLocDataset, parse_cutout_name
+from pipelines.synthetic import SETTINGS
+
+# The tiny preset's seed every module uses (one dataset generated a session; test_synthetic generates it once more
+# to check that a seed gives the same bytes).
+TINY_SEED = 3
+# pipelines.synthetic's settings of the tiny preset (num_retrieved, resize_max): the session's baseline runs with them
+TINY_SETTINGS = SETTINGS["tiny"]
+
+
+class TruePoses(InLocDataset):
+    """The tiny dataset with the generator's exact cutout cameras and poses, every cutout posed: recovering them
+    from XYZcut (what InLocDataset does; tested in test_datasets and test_pipeline) takes minutes for the 144
+    cutouts on a shared 2-core machine."""
+
+    def cutout_pose(self, name):
+        p = parse_cutout_name(name)
+        return S.cutout_camera("tiny"), S.cutout_pose(self.scan_alignment(name), p.yaw, p.pitch), 0.0
+
+    def precompute_poses(self, names=None, num_workers=1):
+        pass
+
+    def posed_database_names(self, floors=None):
+        return self.database_names(floors)
+
+
+def copy_outputs(src: Path, dst: Path, pattern: str = "*") -> Path:
+    """The files of a shared outputs folder matching pattern (not its sub-folders), copied into dst."""
+    dst.mkdir(parents=True, exist_ok=True)
+    for f in Path(src).glob(pattern):
+        if f.is_file():
+            shutil.copy2(f, dst / f.name)
+    return dst
 
 
 @pytest.fixture(scope="module")
@@ -17,18 +57,47 @@ def one_torch_thread():
 def tiny_dataset_of(tmp_path_factory):
     """tiny_dataset_of(seed): the tiny preset's dataset of a seed, generated once a session (several modules
     read it; no test writes into it: outputs and caches go to their own folders)."""
-    from hloc_rendernet.datasets import synthetic
     made = {}
 
-    def get(seed: int):
+    def get(seed: int = TINY_SEED):
         if seed not in made:
-            made[seed] = synthetic.main(tmp_path_factory.mktemp(f"tiny-{seed}") / "dataset", preset="tiny", seed=seed)
+            made[seed] = S.main(tmp_path_factory.mktemp(f"tiny-{seed}") / "dataset", preset="tiny", seed=seed)
         return made[seed]
     return get
 
 
 @pytest.fixture(scope="session")
-def env(tmp_path_factory, tiny_dataset_of):
-    """test_build_virtual_db.build_env on the tiny dataset of its SEED: read by several modules, built once."""
-    from test_build_virtual_db import SEED, build_env
-    return build_env(tmp_path_factory.mktemp("vdb"), tiny_dataset_of(SEED))
+def tiny(tiny_dataset_of):
+    """The tiny dataset of TINY_SEED."""
+    return tiny_dataset_of(TINY_SEED)
+
+
+@pytest.fixture(scope="session")
+def tiny_baseline_of(tmp_path_factory, tiny):
+    """tiny_baseline_of(backend): the outputs folder of pipelines.inloc.run on the tiny dataset (TINY_SETTINGS)
+    with that backend ('auto': hloc's steps where hloc is installed, as the pipelines run by default), run once a
+    session. Read only: a test that writes into it copies it first (copy_outputs)."""
+    from hloc_rendernet import hloc_plugin
+    from pipelines import inloc as inloc_pipeline
+    made = {}
+
+    def get(backend: str = "auto"):
+        backend = hloc_plugin.resolve_backend(backend)
+        if backend not in made:
+            out = tmp_path_factory.mktemp(f"baseline-{backend}")
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                res = inloc_pipeline.run(tiny, out, backend=backend, **TINY_SETTINGS)
+            finally:
+                torch.set_num_threads(threads)
+            made[backend] = (out, res)
+        return made[backend]
+    return get
+
+
+@pytest.fixture(scope="session")
+def env(tmp_path_factory, tiny):
+    """test_build_virtual_db.build_env on the tiny dataset: read by several modules, built once."""
+    from test_build_virtual_db import build_env
+    return build_env(tmp_path_factory.mktemp("vdb"), tiny)

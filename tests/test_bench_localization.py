@@ -13,7 +13,9 @@ from hloc_rendernet.io import write_poses
 from hloc_rendernet.rendernet import RenderNet, save_checkpoint
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 from pipelines import rendernet as pipeline
-from test_build_virtual_db import SEED, TEACHERS, TruePoses
+
+from conftest import TruePoses
+from test_build_virtual_db import TEACHERS
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 PV_ROW = "Baseline (per-view hypotheses)"
@@ -25,15 +27,12 @@ class LevelCutouts(TruePoses):
     def database_names(self, floors=None):
         return [n for n in super().database_names(floors) if parse_cutout_name(n).pitch == 0]
 
-    def posed_database_names(self, floors=None):
-        return self.database_names(floors)
-
 
 @pytest.fixture(scope="module")
-def ablation(tmp_path_factory, tiny_dataset_of):
+def ablation(tmp_path_factory, tiny):
     """An ablation folder as pipelines.rendernet writes it: baseline files, then the VA + PR row."""
     root = tmp_path_factory.mktemp("bench-loc")
-    ds_dir = tiny_dataset_of(SEED)
+    ds_dir = tiny
     out = root / "out"
     dataset = LevelCutouts(ds_dir, cache_dir=out)
     files = pipeline.database_files(dataset, out, num_retrieved=3, resize_max=320)

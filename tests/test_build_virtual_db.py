@@ -10,23 +10,15 @@ import torch
 from hloc_rendernet import build_virtual_db as B
 from hloc_rendernet import extract_features, extract_global, io, match_features
 from hloc_rendernet import virtual_views as V
-from hloc_rendernet.datasets import synthetic as S
-from hloc_rendernet.datasets.inloc import InLocDataset, parse_cutout_name
+from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.geometry import camera_matrix
 from hloc_rendernet.render import render
 from hloc_rendernet.rendernet import RenderNet, load_model, save_checkpoint
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 
-SEED = 3
+from conftest import TruePoses
+
 TEACHERS = {"local": "xfeat", "global": "vlad"}
-
-
-class TruePoses(InLocDataset):
-    """The generator's exact cutout cameras and poses (recovering them from XYZcut is slow on 2 shared cores)."""
-
-    def cutout_pose(self, name):
-        p = parse_cutout_name(name)
-        return S.cutout_camera("tiny"), S.cutout_pose(self.scan_alignment(name), p.yaw, p.pitch), 0.0
 
 
 def _checkpoint(path, global_dim, teachers=TEACHERS, **conf):

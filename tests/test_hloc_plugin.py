@@ -18,11 +18,9 @@ import torch
 from hloc_rendernet import hloc_plugin, io, localize
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.geometry import pose_error
-from pipelines import inloc as inloc_pipeline
 
 HLOC_REASON = ("hloc is not installed (it is on no package registry: pip install it from "
                "https://github.com/cvg/Hierarchical-Localization to run the agreement tests)")
-SETTINGS = {"num_retrieved": 10, "resize_max": 320}  # pipelines.synthetic's tiny settings
 
 
 @pytest.fixture
@@ -126,18 +124,10 @@ def test_register_is_idempotent_and_never_shadows_hloc(hloc, monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def tiny(tiny_dataset_of):
-    return tiny_dataset_of(0)
-
-
-@pytest.fixture(scope="module")
-def runs(hloc, tiny, tmp_path_factory, one_torch_thread):
-    """The baseline pipeline on both backends: {backend: outputs dir}."""
-    out = {}
-    for backend in ("own", "hloc"):
-        out[backend] = tmp_path_factory.mktemp(f"out-{backend}")
-        inloc_pipeline.run(tiny, out[backend], backend=backend, **SETTINGS)
-    return out
+def runs(hloc, tiny_baseline_of):
+    """The baseline pipeline on both backends (the session's runs on the tiny dataset, conftest; read only):
+    {backend: outputs dir}."""
+    return {backend: tiny_baseline_of(backend)[0] for backend in ("own", "hloc")}
 
 
 def h5_datasets(path):

@@ -1,6 +1,8 @@
 """hloc file formats, evaluation and the PnP core, on small hand-made data."""
 
 import json
+import subprocess
+import sys
 
 import h5py
 import numpy as np
@@ -152,29 +154,26 @@ def test_per_view_hypotheses_find_a_pose_the_pooled_ransac_misses():
         estimate_pose(uv2d, p3d, camera, {**conf, "hypotheses": "per_cluster"}, groups=groups)
 
 
-def _hold_open(path, ready, release):
-    with h5py.File(path, "r", libver="latest"):
-        ready.set()
-        release.wait(30)
+# A process holding an HDF5 file open (h5py alone: it starts in a fraction of the time a spawned copy of this module,
+# with torch, takes on a loaded machine); it says "open", then holds the file until its stdin closes.
+HOLD_OPEN = "import sys, h5py\nwith h5py.File(sys.argv[1], 'r', libver='latest'):\n    print('open', flush=True)\n" \
+            "    sys.stdin.read()\n"
 
 
 def test_open_h5_names_a_file_another_process_holds(tmp_path):
     """HDF5's file lock is not corruption: the error says another process has the file open."""
-    import multiprocessing as mp
     path = tmp_path / "feats.h5"
     with h5py.File(path, "w") as f:
         f["x"] = 1
-    ctx = mp.get_context("spawn")
-    ready, release = ctx.Event(), ctx.Event()
-    holder = ctx.Process(target=_hold_open, args=(str(path), ready, release))
-    holder.start()
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_OPEN, str(path)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
     try:
-        assert ready.wait(30)
+        assert holder.stdout.readline().strip() == "open"  # waits for the holder (an empty line: it failed)
         with pytest.raises(OSError, match="feats.h5 is open in another process") as err:
             io.open_h5(path, "a", what="features file")
         assert not isinstance(err.value, io.FormatError)
     finally:
-        release.set()
-        holder.join(30)
+        holder.stdin.close()
+        holder.wait(60)
     with io.open_h5(path, "a") as f:  # released: opens, nothing was harmed
         assert f["x"][()] == 1

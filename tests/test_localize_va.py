@@ -11,12 +11,12 @@ from scipy.spatial.transform import Rotation
 from hloc_rendernet import build_virtual_db as B
 from hloc_rendernet import io, localize, match_features, pairs_from_retrieval
 from hloc_rendernet.build_virtual_db import RenderImageNet
-from hloc_rendernet.datasets import synthetic as S
 from hloc_rendernet.geometry import pixel_rays, pose_error
 from hloc_rendernet.pose_refinement import PoseRefiner
 from hloc_rendernet.rendernet import RenderNet, save_checkpoint
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 from pipelines import rendernet as pipeline
+from conftest import TINY_SETTINGS, TruePoses, copy_outputs
 from test_build_virtual_db import TEACHERS, _copy_files
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -169,12 +169,13 @@ def test_query_without_matches_in_either_stage_is_logged_as_failed(env, va, tmp_
     assert "refinement" not in logs["loc"][query] and io.read_poses(results) == {}
 
 
-def test_ablation_writes_every_row(tmp_path):
+def test_ablation_writes_every_row(tiny, tiny_baseline_of, tmp_path, monkeypatch):
     """All rows of the paper's Table II, by name, in the table and eval.json (untrained networks, few views)."""
-    ds_dir = S.main(tmp_path / "tiny", preset="tiny", seed=3)
-    out = tmp_path / "out"
-    kw = {"num_retrieved": 3, "resize_max": 320}
-    pipeline.run(ds_dir, out, rows=("Baseline",), **kw)
+    # the session's baseline folder (its features, global descriptors and fitted model; the Baseline row is
+    # localized again with num_retrieved 3), and the generator's exact cutout poses (pose recovery: test_pipeline)
+    out = copy_outputs(tiny_baseline_of()[0], tmp_path / "out")
+    monkeypatch.setattr(pipeline, "InLocDataset", TruePoses)
+    kw = {"num_retrieved": 3, "resize_max": TINY_SETTINGS["resize_max"]}
     gmodel = GlobalModel.load(next(out.glob("global-feats-*-model.npz")))
     torch.manual_seed(0)
     net = RenderNet({"descriptor_dim": 64, "global_dim": gmodel.dim})
@@ -183,7 +184,7 @@ def test_ablation_writes_every_row(tmp_path):
              "pretrain": save_checkpoint(tmp_path / "rn0.pt", net, {"model": net.conf}, TEACHERS),
              "render_image": save_checkpoint(tmp_path / "ri.pt", ri, {"model": ri.conf}, TEACHERS)}
     few = {"directions": ["front"], "yaws": [0, 120, 240], "floors": {}}
-    res = pipeline.run(ds_dir, out, rows=tuple(pipeline.ROWS), checkpoints=ckpts, virtual_conf=few, **kw)
+    res = pipeline.run(tiny, out, rows=tuple(pipeline.ROWS), checkpoints=ckpts, virtual_conf=few, **kw)
     assert list(res) == list(pipeline.ROWS)
     data = json.loads((out / "eval.json").read_text())
     assert set(data) == set(pipeline.ROWS) >= {

@@ -14,17 +14,13 @@ from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.geometry import pose_error
 from pipelines import inloc as inloc_pipeline
 
-
-@pytest.fixture(scope="module")
-def tiny(tiny_dataset_of):
-    return tiny_dataset_of(3)
+from conftest import TINY_SEED, TINY_SETTINGS, copy_outputs
 
 
 @pytest.fixture(scope="module")
-def baseline(tiny, tmp_path_factory):
-    outputs = tmp_path_factory.mktemp("outputs")
-    res = inloc_pipeline.run(tiny, outputs, num_retrieved=5)
-    return outputs, res
+def baseline(tiny_baseline_of):
+    """The session's baseline on the tiny dataset (conftest; the default backend), read only."""
+    return tiny_baseline_of()
 
 
 def test_pipeline_writes_hloc_files_and_eval(baseline, tiny):
@@ -47,7 +43,7 @@ def test_pipeline_writes_hloc_files_and_eval(baseline, tiny):
     assert res["all"]["num_queries"] == len(dataset.query_names())
 
 
-def test_query_at_a_cutout_pose_is_localized(tiny, tmp_path):
+def test_query_at_a_cutout_pose_is_localized(tiny, baseline, tmp_path):
     """A database cutout used as a query comes out at its own pose (5 cm, 1 deg)."""
     src = InLocDataset(tiny)
     db_name = [n for n in src.database_names() if n.endswith("_0.jpg")][3]
@@ -60,7 +56,10 @@ def test_query_at_a_cutout_pose_is_localized(tiny, tmp_path):
     cv2.imwrite(str(root / query), cv2.imread(str(tiny / db_name)))
     io.write_intrinsics(root / "queries_with_intrinsics.txt", {query: camera})
     io.write_poses(root / "query_poses.txt", {query.split("/")[-1]: T_true})
-    res = inloc_pipeline.run(root, tmp_path / "out", num_retrieved=3)
+    # the database's features, global descriptors and fitted model are the baseline's (the same images): the
+    # pipeline extracts the new query only
+    copy_outputs(baseline[0], tmp_path / "out", "*feats-*")
+    res = inloc_pipeline.run(root, tmp_path / "out", **{**TINY_SETTINGS, "num_retrieved": 3})
     results = io.read_poses(next((tmp_path / "out").glob("*_baseline.txt")))
     dt, dr = pose_error(results["DUC1_IMG_9999.JPG"], T_true)
     assert dt < 0.05 and dr < 1.0, (dt, dr)
@@ -104,7 +103,7 @@ def test_inloc_reader_on_generated_data(tiny):
     dataset = InLocDataset(tiny)
     camera_true = synthetic.cutout_camera("tiny")
     for floor in ("DUC1", "DUC2"):
-        scene = synthetic.build_floor("tiny", 3, floor)
+        scene = synthetic.build_floor("tiny", TINY_SEED, floor)
         scan_id, world_from_scan = scene.scans[0]
         for yaw, pitch in ((0, 0), (150, -30), (300, 30)):
             name = synthetic.cutout_name(floor, scan_id, yaw, pitch)

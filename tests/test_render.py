@@ -276,16 +276,11 @@ def test_bad_inputs_give_clear_errors(scene, camera):
 # From a dataset view and the real teacher
 # --------------------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def tiny_dataset(tiny_dataset_of):
-    return tiny_dataset_of(0)
-
-
-def test_source_from_view_with_xfeat(tiny_dataset):
+def test_source_from_view_with_xfeat(tiny):
     from hloc_rendernet.datasets.inloc import InLocDataset
     from hloc_rendernet.teachers.xfeat import XFeat
 
-    ds = InLocDataset(tiny_dataset)
+    ds = InLocDataset(tiny)
     view = ds.database_view(ds.database_names()[4])
     xfeat = XFeat({"max_keypoints": 256, "dense": True})
     src = SourceView.from_view(view, xfeat)

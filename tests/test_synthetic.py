@@ -13,10 +13,7 @@ from hloc_rendernet.datasets import synthetic as S
 from hloc_rendernet.geometry import camera_center, pixel_rays
 from hloc_rendernet.io import read_intrinsics, read_poses
 
-
-@pytest.fixture(scope="module")
-def tiny(tiny_dataset_of) -> Path:
-    return tiny_dataset_of(0)
+from conftest import TINY_SEED
 
 
 def _hashes(root: Path) -> dict:
@@ -50,7 +47,7 @@ def test_inloc_layout(tiny):
             np.testing.assert_allclose(P[3], [0, 0, 0, 1])
     assert (tiny / S.MARKER).exists() and not (tiny / S.PARTIAL_MARKER).exists()
     marker = json.loads((tiny / S.MARKER).read_text())
-    assert (marker["preset"], marker["seed"], marker["version"]) == ("tiny", 0, S.GENERATOR_VERSION)
+    assert (marker["preset"], marker["seed"], marker["version"]) == ("tiny", TINY_SEED, S.GENERATOR_VERSION)
 
 
 def test_queries_and_ground_truth(tiny):
@@ -66,7 +63,7 @@ def test_queries_and_ground_truth(tiny):
     poses = read_poses(tiny / "query_poses.txt")
     assert list(poses) == names
     for floor in S.FLOORS:
-        scene = S.build_floor("tiny", 0, floor)
+        scene = S.build_floor("tiny", TINY_SEED, floor)
         scan_xy = np.array([T[:2, 3] for _, T in scene.scans])
         for i, T in enumerate(scene.query_poses()):
             np.testing.assert_allclose(poses[f"{floor}_IMG_{i + 1:04d}.JPG"], T, atol=1e-8)
@@ -112,7 +109,7 @@ def test_xyzcut_exact_and_nan_only_where_no_hit(tiny):
     uv = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)
     n_nan = 0
     for floor in S.FLOORS:
-        scene = S.build_floor("tiny", 0, floor)
+        scene = S.build_floor("tiny", TINY_SEED, floor)
         for sid, T in scene.scans:
             P = _scan_pose(tiny, floor, sid)
             np.testing.assert_allclose(P, T, atol=1e-9)
@@ -174,10 +171,10 @@ def test_render_view_api():
 
 def test_same_seed_same_bytes_and_noop(tiny, tmp_path):
     """Every file (JPEGs, .mat with their header, PNGs, text) is byte-identical."""
-    again = S.main(tmp_path / "again", "tiny", seed=0, workers=1)  # thread count changes nothing
+    again = S.main(tmp_path / "again", "tiny", seed=TINY_SEED, workers=1)  # thread count changes nothing
     assert _hashes(again) == _hashes(tiny)
     mtime = (tiny / S.MARKER).stat().st_mtime_ns
-    assert S.main(tiny, "tiny", seed=0) == tiny  # complete: returns at once
+    assert S.main(tiny, "tiny", seed=TINY_SEED) == tiny  # complete: returns at once
     assert (tiny / S.MARKER).stat().st_mtime_ns == mtime
 
 

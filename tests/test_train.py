@@ -7,17 +7,18 @@ import pytest
 import torch
 
 from hloc_rendernet import train as T
-from hloc_rendernet.datasets import synthetic as S
 from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.rendernet import load_checkpoint
+
+from conftest import TruePoses
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def dataset(tiny_dataset_of):
-    return tiny_dataset_of(0)
+def dataset(tiny):
+    return tiny
 
 
 def _conf(dataset, **train):
@@ -246,19 +247,6 @@ def test_render_image_finetune_and_build_virtual_db(dataset, render_image_run, t
     from hloc_rendernet import build_virtual_db as B
     from hloc_rendernet import extract_features, extract_global
     from hloc_rendernet.datasets import inloc
-
-    class TruePoses(inloc.InLocDataset):
-        """The generator's exact cutout poses (recovering them from XYZcut is slow on 2 shared cores)."""
-
-        def cutout_pose(self, name):
-            p = parse_cutout_name(name)
-            return S.cutout_camera("tiny"), S.cutout_pose(self.scan_alignment(name), p.yaw, p.pitch), 0.0
-
-        def precompute_poses(self, names=None, num_workers=1):
-            pass
-
-        def posed_database_names(self, floors=None):
-            return self.database_names(floors)
 
     monkeypatch.setattr(inloc, "InLocDataset", TruePoses)  # the one fine-tuning opens too
     db = TruePoses(dataset)

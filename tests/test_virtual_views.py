@@ -7,25 +7,16 @@ import pytest
 
 from hloc_rendernet import virtual_views as V
 from hloc_rendernet.datasets import synthetic as S
-from hloc_rendernet.datasets.inloc import InLocDataset, parse_cutout_name
+from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.geometry import camera_center
 from hloc_rendernet.io import FormatError
 
-SEED = 3
-
-
-class TruePoses(InLocDataset):
-    """The tiny dataset with the generator's exact cutout cameras and poses: recovering them from XYZcut
-    (what InLocDataset does) takes minutes for the 144 cutouts on a shared 2-core machine."""
-
-    def cutout_pose(self, name):
-        p = parse_cutout_name(name)
-        return S.cutout_camera("tiny"), S.cutout_pose(self.scan_alignment(name), p.yaw, p.pitch), 0.0
+from conftest import TINY_SEED, TruePoses
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    return TruePoses(S.main(tmp_path_factory.mktemp("vv") / "tiny", preset="tiny", seed=SEED))
+def dataset(tiny):
+    return TruePoses(tiny)
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +68,7 @@ def test_conf_per_floor_and_names():
 
 
 def test_behind_wall_is_rejected(dataset):
-    scene = S.build_floor("tiny", SEED, "DUC1")
+    scene = S.build_floor("tiny", TINY_SEED, "DUC1")
     scan_id, world_from_scan = scene.scans[0]
     c = world_from_scan[:3, 3]
     a = np.radians(np.arange(0, 360, 5))

@@ -146,10 +146,14 @@ def test_per_view_hypotheses_find_a_pose_the_pooled_ransac_misses():
     T_est, inliers = estimate_pose(uv2d, p3d, camera, conf, groups=groups)
     dt, dr = pose_error(T_est, T)
     assert dt < 0.01 and dr < 0.1 and inliers[:60].all() and inliers.sum() < 90
-    without = estimate_pose(uv2d, p3d, camera, conf)
-    assert (without is None) == (pooled is None)
-    if pooled is not None:
-        np.testing.assert_array_equal(without[0], pooled[0])
+    # without groups, "per_view" is the pooled RANSAC (on the good view and two wrong ones: the same branch as on
+    # all 31, at a tenth of the RANSAC's cost)
+    some = slice(0, 1200)
+    without, pooled_some = (estimate_pose(uv2d[some], p3d[some], camera, c) for c in (conf, confs["inloc"]))
+    assert (without is None) == (pooled_some is None)
+    if pooled_some is not None:
+        np.testing.assert_array_equal(without[0], pooled_some[0])
+        np.testing.assert_array_equal(without[1], pooled_some[1])
     with pytest.raises(ValueError, match="hypotheses"):
         estimate_pose(uv2d, p3d, camera, {**conf, "hypotheses": "per_cluster"}, groups=groups)
 

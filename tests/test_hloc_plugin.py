@@ -15,7 +15,7 @@ import pycolmap
 import pytest
 import torch
 
-from hloc_rendernet import extract_features, hloc_plugin, io, localize
+from hloc_rendernet import hloc_plugin, io, localize
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.geometry import pose_error
 

@@ -1,6 +1,6 @@
 """bench/device_check.sh --dry-run: every section runs on the CPU (same scripts, small numbers) into one JSON.
 
-On the session's tiny dataset (generated once by conftest's ``tiny_dataset_of``): about a minute of CPU.
+On the session's tiny dataset (conftest's ``tiny``, generated once): about a minute of CPU.
 """
 
 import json
@@ -11,7 +11,6 @@ import sys
 from pathlib import Path
 
 from bench import device_check as DC
-from test_build_virtual_db import SEED
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -20,12 +19,12 @@ def _number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def test_dry_run_writes_every_section_with_numbers(tmp_path, tiny_dataset_of):
+def test_dry_run_writes_every_section_with_numbers(tmp_path, tiny):
     out = tmp_path / "x.json"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHON": sys.executable}
     env.pop("OUT", None)
     proc = subprocess.run(["bash", str(ROOT / "bench" / "device_check.sh"), "--dry-run", "--output", str(out),
-                           "--dataset", str(tiny_dataset_of(SEED)), "--workdir", str(tmp_path / "work")],
+                           "--dataset", str(tiny), "--workdir", str(tmp_path / "work")],
                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     doc = json.loads(out.read_text())

@@ -99,12 +99,27 @@ def project(points_world: np.ndarray, camera: dict, cam_from_world: np.ndarray):
 
 
 def reprojection_inliers(cam_from_world: np.ndarray, points2d: np.ndarray, points3d: np.ndarray, camera: dict,
-                         max_error: float) -> np.ndarray:
+                         max_error: float, chunk: int = 1 << 22) -> np.ndarray:
     """(N,) bool: the world points (N, 3) in front of the camera that project less than max_error px from their
-    points2d (N, 2), hloc's convention."""
-    uv, depth = project(points3d, camera, cam_from_world)
-    with np.errstate(invalid="ignore"):
-        return (depth > 0) & (np.linalg.norm(uv - points2d, axis=1) < max_error)
+    points2d (N, 2), hloc's convention. Batched: cam_from_world (K, 4, 4) gives (K, N), each row what the pose
+    alone gives (the same operations per pose; at most ``chunk`` projected points held at a time).
+
+    The one definition of a PnP inlier outside pycolmap: scoring of hypotheses and PR's shared counts use it.
+    """
+    T = np.asarray(cam_from_world, dtype=np.float64)
+    if T.ndim == 2:
+        return reprojection_inliers(T[None], points2d, points3d, camera, max_error, chunk)[0]
+    K_t = camera_matrix(camera).T  # a transposed view, as project() multiplies by
+    out = np.empty((len(T), len(points3d)), bool)
+    step = max(1, chunk // max(1, len(points3d)))
+    for k in range(0, len(T), step):
+        Tk = T[k:k + step]
+        p_cam = points3d @ Tk[:, :3, :3].transpose(0, 2, 1) + Tk[:, None, :3, 3]  # (k, N, 3), as transform_points
+        uvw = p_cam @ K_t
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = uvw[..., :2] / uvw[..., 2:3] - 0.5
+            out[k:k + step] = (p_cam[..., 2] > 0) & (np.linalg.norm(uv - points2d, axis=-1) < max_error)
+    return out
 
 
 def pixel_rays(camera: dict, uv: np.ndarray) -> np.ndarray:

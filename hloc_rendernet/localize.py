@@ -34,7 +34,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from . import logger
+from . import db_points, logger
+from .db_points import interpolate_xyz
 from .geometry import reprojection_inliers, rotmat_to_qvec
 from .io import FormatError, find_pair, open_h5, parse_retrieval, require_file, write_poses
 from .pose_refinement import floor_of
@@ -57,47 +58,31 @@ confs = {
 }
 
 
-def interpolate_xyz(xyz: np.ndarray, keypoints: np.ndarray):
-    """Sample a per-pixel 3D map at sub-pixel keypoints.
-
-    Bilinear first; where one of the four neighbours is NaN, the nearest pixel instead
-    (localize_inloc's rule, which keeps the most points with depth).
-    xyz: (H, W, 3), NaN where unknown. keypoints: (N, 2) in hloc's convention.
-    Returns points (N, 3) and valid (N,) bool.
-    """
-    h, w = xyz.shape[:2]
-    kp = np.asarray(keypoints, dtype=np.float64)
-    x = np.clip(kp[:, 0], 0, w - 1)
-    y = np.clip(kp[:, 1], 0, h - 1)
-    x0 = np.clip(np.floor(x).astype(int), 0, w - 2) if w > 1 else np.zeros(len(x), int)
-    y0 = np.clip(np.floor(y).astype(int), 0, h - 2) if h > 1 else np.zeros(len(y), int)
-    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
-    wx, wy = (x - x0)[:, None], (y - y0)[:, None]
-    bilinear = ((1 - wx) * (1 - wy) * xyz[y0, x0] + wx * (1 - wy) * xyz[y0, x1]
-                + (1 - wx) * wy * xyz[y1, x0] + wx * wy * xyz[y1, x1])
-    nearest = xyz[np.rint(y).astype(int), np.rint(x).astype(int)]
-    points = np.where(np.isnan(bilinear).any(1, keepdims=True), nearest, bilinear)
-    valid = ~np.isnan(points).any(1)
-    return points, valid
-
-
 class Database3D:
-    """3D world points of database keypoints: per-pixel 3D for real views, stored points for virtual ones.
+    """3D world points of database keypoints: stored or per-pixel 3D for real views, stored points for virtual ones.
 
-    world_xyz: name -> (H, W, 3) world 3D map of a real view (read on demand); virtual_geometry: the
-    ``virtual-geometry.h5`` of :mod:`build_virtual_db` (kept open; close with :meth:`close`), or None.
+    points3d: a database points file (:mod:`db_points`, kept open): real views' points are read from it and
+    from nothing else. Without one, world_xyz: name -> (H, W, 3) world 3D map of a real view, read and sampled
+    per call (once per pair). virtual_geometry: the ``virtual-geometry.h5`` of :mod:`build_virtual_db` (kept
+    open), or None. Close with :meth:`close`.
     """
 
-    def __init__(self, world_xyz, virtual_geometry: Path | None = None):
+    def __init__(self, world_xyz, virtual_geometry: Path | None = None, points3d: Path | None = None):
         self.world_xyz = world_xyz
-        self.geometry = None
+        self.geometry = self.stored = None
         if virtual_geometry is not None:
             require_file(Path(virtual_geometry), "virtual geometry file")
             self.geometry = open_h5(virtual_geometry, what="virtual geometry file")
+        if points3d is not None:
+            self.stored = db_points.DatabasePoints(points3d)
 
-    def points(self, name: str, keypoints: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(points (n, 3), valid (n,)) of the keypoints idx (n,) of view name (keypoints (N, 2) of its group)."""
+    def points(self, name: str, keypoints: np.ndarray, idx: np.ndarray,
+               features: str = "the features file") -> tuple[np.ndarray, np.ndarray]:
+        """(points (n, 3), valid (n,)) of the keypoints idx (n,) of view name (keypoints (N, 2) of its group in
+        the features file ``features``)."""
         if not name.startswith(VIRTUAL_PREFIX):
+            if self.stored is not None:
+                return self.stored.points(name, keypoints, idx, features)
             return interpolate_xyz(self.world_xyz(name), keypoints[idx])
         if self.geometry is None:
             raise KeyError(f"retrieved virtual view {name!r} but no virtual geometry file was given")
@@ -111,8 +96,9 @@ class Database3D:
         return pts, np.isfinite(pts).all(1)
 
     def close(self):
-        if self.geometry is not None:
-            self.geometry.close()
+        for fd in (self.geometry, self.stored):
+            if fd is not None:
+                fd.close()
 
 
 def _pose_dict(T: np.ndarray) -> dict:
@@ -183,17 +169,18 @@ def _best_of_views(points2d, points3d, groups, camera, conf, pooled):
     p2d = np.ascontiguousarray(points2d + 0.5, dtype=np.float64)
     p3d = np.ascontiguousarray(points3d, dtype=np.float64)
     candidates = [pooled[0]] if pooled is not None else []
-    for g in np.unique(groups):
+    # a view's RANSAC has at most as many inliers as correspondences: below min_inliers it cannot give a hypothesis
+    enough = max(conf["min_correspondences"], conf["min_inliers"])
+    views, counts = np.unique(groups, return_counts=True)
+    for g in views[counts >= enough]:
         idx = np.flatnonzero(groups == g)
-        if len(idx) < conf["min_correspondences"]:
-            continue
         ret = pycolmap.estimate_absolute_pose(p2d[idx], p3d[idx], cam, options)
         if ret is not None and ret["num_inliers"] >= conf["min_inliers"]:
             candidates.append(_matrix(ret["cam_from_world"]))
     if not candidates:
         return None
-    agree = [reprojection_inliers(T, points2d, points3d, camera, max_error) for T in candidates]
-    best = int(np.argmax([a.sum() for a in agree]))  # first of the best: the pooled RANSAC's pose on a tie
+    agree = reprojection_inliers(np.stack(candidates), points2d, points3d, camera, max_error)  # (K, N) in one go
+    best = int(np.argmax(agree.sum(1)))  # first of the best: the pooled RANSAC's pose on a tie
     if best == 0 and pooled is not None:
         return pooled
     T, inliers = candidates[best], agree[best]
@@ -240,7 +227,7 @@ def correspondences_from_retrieved(query: str, retrieved: list[str], world_xyz, 
         if name not in feature_file:
             raise KeyError(f"retrieved image {name!r} is not in features file {feature_file.filename}")
         kp_db = feature_file[name]["keypoints"][()].astype(np.float64)
-        xyz, valid = db3d.points(name, kp_db, idx_db)
+        xyz, valid = db3d.points(name, kp_db, idx_db, feature_file.filename)
         entry.update(used=True, with_3d=int(valid.sum()))
         p2d.append(query_keypoints[idx_q[valid]])
         p3d.append(xyz[valid])
@@ -296,13 +283,15 @@ def localize_query(query: str, camera: dict, retrieved: list[str], world_xyz, fe
 
 def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, results: Path,
          skip_matches: int | None = None, conf: dict | None = None, dataset=None,
-         virtual_geometry: Path | None = None, refiner=None) -> Path:
+         virtual_geometry: Path | None = None, refiner=None, points3d: Path | None = None) -> Path:
     """Localize every query of a pairs file; writes ``results`` and ``{results}_logs.json``.
 
     dataset: anything with ``query_camera(name)``, ``world_xyz(name)`` (per-pixel world 3D of a
     database view) and ``database_view(name)``; an InLocDataset of ``dataset_dir`` by default.
     virtual_geometry: the ``virtual-geometry.h5`` of the virtual views the pairs name (VA);
     refiner: a :class:`~hloc_rendernet.pose_refinement.PoseRefiner` (PR).
+    points3d: the database points file of the real views (:mod:`db_points`; default: beside ``features``); the
+    real views the pairs retrieve are added to it first where missing or stale, each view's 3D read once.
     """
     conf = {**confs["inloc"], **(conf or {})}
     if skip_matches is not None:
@@ -316,7 +305,11 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
     poses, logs = {}, {"features": str(features), "matches": str(matches), "retrieval": str(retrieval),
                        "virtual_geometry": str(virtual_geometry) if virtual_geometry else None,
                        "refinement": refiner.conf if refiner is not None else None, "conf": conf, "loc": {}}
-    db3d = Database3D(dataset.world_xyz, virtual_geometry)
+    real = sorted({r for rs in retrieval_dict.values() for r in rs if not r.startswith(VIRTUAL_PREFIX)})
+    if real:
+        points3d = db_points.main(features, dataset.world_xyz, real, points3d,
+                                  dataset_root=getattr(dataset, "root", dataset_dir))
+    db3d = Database3D(dataset.world_xyz, virtual_geometry, points3d if real else None)
     with open_h5(features, what="features file") as feature_file, open_h5(matches, what="matches file") as match_file:
         for query, retrieved in tqdm(retrieval_dict.items(), desc="localize"):
             camera = dataset.query_camera(query)
@@ -351,6 +344,8 @@ if __name__ == "__main__":
     parser.add_argument("--results", type=Path, required=True)
     parser.add_argument("--skip_matches", type=int)
     parser.add_argument("--virtual_geometry", type=Path, help="virtual-geometry.h5 of the virtual views in the pairs (VA)")
+    parser.add_argument("--points3d", type=Path, help="database points file (default: <features stem>-points3d.h5 "
+                        "beside the features, built where missing)")
     parser.add_argument("--refine_checkpoint", type=Path, help="RenderNet checkpoint: refine the poses (PR)")
     parser.add_argument("--hypotheses", choices=HYPOTHESES, default=confs["inloc"]["hypotheses"],
                         help="pooled: one RANSAC over all correspondences (localize_inloc's); per_view: also one per "
@@ -366,4 +361,4 @@ if __name__ == "__main__":
         refiner = PoseRefiner(dataset, args.features, args.refine_checkpoint)
     main(args.dataset_dir, args.retrieval, args.features, args.matches, args.results, args.skip_matches,
          conf={"fallback_to_retrieved": args.fallback_to_retrieved, "hypotheses": args.hypotheses}, dataset=dataset,
-         virtual_geometry=args.virtual_geometry, refiner=refiner)
+         virtual_geometry=args.virtual_geometry, refiner=refiner, points3d=args.points3d)

@@ -143,7 +143,8 @@ def localize_va(dataset: InLocDataset, files: dict, vdb: dict, row_dir: Path, re
     match_features.main(match_features.confs[files["matcher"]], pairs, vdb["features"], matches=vdb["matches"])
     return localize.main(dataset.root, pairs, vdb["features"], vdb["matches"], results, dataset=dataset,
                          virtual_geometry=vdb["geometry"], refiner=refiner,
-                         conf={**(loc_conf or {}), "fallback_to_retrieved": fallback})
+                         conf={**(loc_conf or {}), "fallback_to_retrieved": fallback},
+                         points3d=localize.db_points.points_path(files["features"]))  # the real views': the baseline's
 
 
 def localize_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, checkpoints: dict, results: Path,

@@ -143,22 +143,24 @@ class DatabasePoints:
     def __init__(self, path: Path):
         self.path = Path(path)
         self.fd = open_h5(self.path, what="database points file")
-        self.checked: set[str] = set()
+        self.datasets: dict = {}  # name -> its checked points3d dataset (HDF5 path lookups cost ms on a loaded core)
 
     def points(self, name: str, keypoints: np.ndarray, idx: np.ndarray, features: str = "the features file"):
         """(points (n, 3) float64, valid (n,)) of the keypoints idx (n,) of view name; keypoints (N, 2): all
         keypoints of its group in ``features`` (checked against the fingerprint once per name)."""
-        if name not in self.fd or "points3d" not in self.fd[name]:
-            raise KeyError(f"database view {name!r} is not in database points file {self.path} (built from "
-                           f"{self.fd.attrs.get('features')}); build it with hloc_rendernet.db_points for {features}")
-        grp = self.fd[name]
-        if name not in self.checked:
-            if grp.attrs.get("keypoints_sha1") != fingerprint(keypoints):
+        dset = self.datasets.get(name)
+        if dset is None:
+            dset = self.fd.get(f"{name}/points3d")
+            if dset is None:
+                raise KeyError(f"database view {name!r} is not in database points file {self.path} (built from "
+                               f"{self.fd.attrs.get('features')}); build it with hloc_rendernet.db_points for "
+                               f"{features}")
+            if dset.parent.attrs.get("keypoints_sha1") != fingerprint(keypoints):
                 raise FormatError(f"database points of {name!r} in {self.path} were built from other keypoints "
                                   f"than those in {features} (built from {self.fd.attrs.get('features')}): rebuild "
                                   f"them with hloc_rendernet.db_points, or delete {self.path}")
-            self.checked.add(name)
-        pts = grp["points3d"][()][idx]
+            self.datasets[name] = dset
+        pts = dset[()][idx]
         return pts, ~np.isnan(pts).any(1)
 
     def close(self):

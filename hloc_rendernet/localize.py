@@ -224,9 +224,10 @@ def correspondences_from_retrieved(query: str, retrieved: list[str], world_xyz, 
         per_view.append(entry)
         if len(idx_q) == 0 or (skip_matches and len(idx_q) < skip_matches):
             continue
-        if name not in feature_file:
+        kp_db = feature_file.get(f"{name}/keypoints")  # one HDF5 lookup (each costs ~1 ms on a loaded core)
+        if kp_db is None:
             raise KeyError(f"retrieved image {name!r} is not in features file {feature_file.filename}")
-        kp_db = feature_file[name]["keypoints"][()].astype(np.float64)
+        kp_db = kp_db[()].astype(np.float64)
         xyz, valid = db3d.points(name, kp_db, idx_db, feature_file.filename)
         entry.update(used=True, with_3d=int(valid.sum()))
         p2d.append(query_keypoints[idx_q[valid]])

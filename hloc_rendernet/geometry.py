@@ -99,10 +99,11 @@ def project(points_world: np.ndarray, camera: dict, cam_from_world: np.ndarray):
 
 
 def reprojection_inliers(cam_from_world: np.ndarray, points2d: np.ndarray, points3d: np.ndarray, camera: dict,
-                         max_error: float, chunk: int = 1 << 22) -> np.ndarray:
+                         max_error: float, chunk: int = 1 << 16) -> np.ndarray:
     """(N,) bool: the world points (N, 3) in front of the camera that project less than max_error px from their
     points2d (N, 2), hloc's convention. Batched: cam_from_world (K, 4, 4) gives (K, N), each row what the pose
-    alone gives (the same operations per pose; at most ``chunk`` projected points held at a time).
+    alone gives (the same operations per pose, bit for bit; ``chunk`` projected points at a time, which keeps
+    the temporaries in cache: larger chunks were slower here).
 
     The one definition of a PnP inlier outside pycolmap: scoring of hypotheses and PR's shared counts use it.
     """

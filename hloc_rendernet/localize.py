@@ -3,8 +3,10 @@
 What hloc's ``localize_inloc`` does, for any dataset whose database views give per-pixel
 3D (InLoc cutouts, ScanNet frames, our generated buildings): for each query, all retrieved
 database images with at least ``skip_matches`` matches are pooled into one PnP problem
-(pycolmap's LO-RANSAC + refinement). Per-pixel 3D is read only when a match needs it, so
-memory does not grow with the database. Differences to localize_inloc, on purpose:
+(pycolmap's LO-RANSAC + refinement). The world point of each database keypoint is sampled from its view's
+per-pixel 3D once per database, one view at a time, into a points file beside features.h5 (:mod:`db_points`,
+built by :func:`main` for the views the pairs retrieve), not once per pair; the same values, so the same poses.
+Differences to localize_inloc, on purpose:
 - 0.5 is added to keypoints before PnP (COLMAP's pixel convention; localize_inloc skips it);
 - the query camera comes from the dataset (queries_with_intrinsics.txt or the iPhone 7 rule
   scaled to the image width), and the RANSAC threshold scales with the query width

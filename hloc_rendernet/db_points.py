@@ -101,7 +101,7 @@ def main(features: Path, world_xyz: Callable[[str], np.ndarray], names: Iterable
     output = points_path(features) if output is None else Path(output)
     require_file(features, "features file")
     names = list(dict.fromkeys(names))
-    root = None if dataset_root is None else str(dataset_root)
+    root = None if dataset_root is None else str(Path(dataset_root).resolve())  # the same root however spelt
     mode = "a"
     if output.exists():
         with open_h5(output, what="database points file") as fd:
@@ -177,4 +177,4 @@ if __name__ == "__main__":
     from .datasets.inloc import InLocDataset
     dataset = InLocDataset(args.dataset)
     db_names = args.names.read_text().split() if args.names else dataset.database_names()
-    main(args.features, dataset.world_xyz, db_names, args.output, dataset_root=args.dataset)
+    main(args.features, dataset.world_xyz, db_names, args.output, dataset_root=dataset.root)

@@ -7,7 +7,8 @@ Localization needs, for each matched database keypoint, its world point: the rea
 (:func:`interpolate_xyz`). Reading that map once per (query, retrieved view) pair reads each cutout's map
 dozens of times; this step reads it once per database, samples every keypoint of the view, and writes
 
-- ``<features stem>-points3d.h5`` (:func:`points_path`) beside the features file: one group per database
+- ``points3d-<features stem>.h5`` (:func:`points_path`) beside the features file (a name that globs for
+  ``feats-*.h5`` do not pick up): one group per database
   image name with ``points3d`` (N, 3) float64, the world point of keypoint i of that name's group in
   features.h5, NaN (the whole row) where the map has no 3D there. float64 because the map is float64 and
   :func:`interpolate_xyz` computes in float64: the stored points are the very values the pairwise read gave,
@@ -35,7 +36,7 @@ from tqdm import tqdm
 from . import logger
 from .io import FormatError, clean_partial, open_h5, require_file, write_group
 
-SUFFIX = "-points3d"
+PREFIX = "points3d-"
 
 
 def interpolate_xyz(xyz: np.ndarray, keypoints: np.ndarray):
@@ -63,9 +64,9 @@ def interpolate_xyz(xyz: np.ndarray, keypoints: np.ndarray):
 
 
 def points_path(features: Path) -> Path:
-    """The points file of a features file: ``<features stem>-points3d.h5`` beside it."""
+    """The points file of a features file: ``points3d-<features stem>.h5`` beside it."""
     features = Path(features)
-    return features.with_name(f"{features.stem}{SUFFIX}.h5")
+    return features.with_name(f"{PREFIX}{features.stem}.h5")
 
 
 def fingerprint(keypoints: np.ndarray) -> str:
@@ -171,7 +172,7 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dataset", type=Path, required=True, help="InLoc-layout dataset root")
     parser.add_argument("--features", type=Path, required=True, help="features.h5 holding the database views")
-    parser.add_argument("--output", type=Path, help="default: <features stem>-points3d.h5 beside the features")
+    parser.add_argument("--output", type=Path, help="default: points3d-<features stem>.h5 beside the features")
     parser.add_argument("--names", type=Path, help="text file of database names (default: every cutout)")
     args = parser.parse_args()
     from .datasets.inloc import InLocDataset

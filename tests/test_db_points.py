@@ -52,7 +52,7 @@ def test_points_equal_interpolate_xyz_of_every_keypoint_nan_where_invalid(env, f
         kp = fd[names[0]]["keypoints"][()]
     _set_keypoints(feats, names[0], np.concatenate([kp, edge.astype(kp.dtype)]))
     path = db_points.main(feats, env["dataset"].world_xyz, names, dataset_root=env["ds"])
-    assert path == feats.with_name("feats-points3d.h5")
+    assert path == feats.with_name("points3d-feats.h5")
     nan_rows = 0
     with h5py.File(path, "r") as fp, h5py.File(feats, "r") as ff:
         assert fp.attrs["features"] == str(feats)

@@ -170,7 +170,8 @@ def localize_va(dataset: InLocDataset, files: dict, vdb: dict, row_dir: Path, re
                         overwrite=overwrite)
     return localize.main(dataset.root, pairs, vdb["features"], vdb["matches"], results, dataset=dataset,
                          virtual_geometry=vdb["geometry"], refiner=refiner,
-                         conf={**(loc_conf or {}), "fallback_to_retrieved": fallback}, overwrite=overwrite)
+                         conf={**(loc_conf or {}), "fallback_to_retrieved": fallback}, overwrite=overwrite,
+                         points3d=localize.db_points.points_path(files["features"]))  # the real views': the baseline's
 
 
 def localize_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, checkpoints: dict, results: Path,

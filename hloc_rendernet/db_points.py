@@ -33,8 +33,8 @@ from typing import Callable, Iterable
 import numpy as np
 from tqdm import tqdm
 
-from . import logger
-from .io import FormatError, clean_partial, open_h5, require_file, write_group
+from . import logger, provenance
+from .io import FormatError, atomic_h5, open_h5, require_file, write_group
 
 PREFIX = "points3d-"
 
@@ -103,31 +103,37 @@ def main(features: Path, world_xyz: Callable[[str], np.ndarray], names: Iterable
     require_file(features, "features file")
     names = list(dict.fromkeys(names))
     root = None if dataset_root is None else str(Path(dataset_root).resolve())  # the same root however spelt
-    mode = "a"
-    if output.exists():
-        with open_h5(output, what="database points file") as fd:
-            recorded = fd.attrs.get("dataset")
-        if root is not None and recorded is not None and recorded != root:
-            logger.warning("Database points file %s was built for dataset %s, not %s: rebuilding it.",
-                           output, recorded, root)
-            mode = "w"
-    with open_h5(features, what="features file") as ff, open_h5(output, mode, what="database points file") as fd:
-        clean_partial(fd)
-        fd.attrs.setdefault("features", str(features))
-        if root is not None:
-            fd.attrs["dataset"] = root
-        todo = []
+    # Its provenance record names the dataset only: each view's freshness is its keypoints' fingerprint (the
+    # features file grows, and build_virtual_db adds to copies of it, without changing the real views' keypoints).
+    rec = provenance.make_record("db_points", {"rule": "db_points.view_points"}, {"dataset": root})
+    if output.exists() and not provenance.same(provenance.check_owned(output, "db_points", "database points file"),
+                                               rec):
+        logger.warning("Database points file %s was built for another dataset than %s: rebuilding it.", output, root)
+    provenance.prepare(output, rec, overwrite=True, what="database points file")  # ours and stale: rebuilt
+    todo = []
+    with open_h5(features, what="features file") as ff:
+        stored = {}
+        if output.exists():
+            with open_h5(output, what="database points file") as fd:
+                stored = {n: fd[n].attrs.get("keypoints_sha1") for n in names if n in fd and "points3d" in fd[n]}
         for name in names:
             sha = fingerprint(_keypoints(ff, name))
-            if name in fd and "points3d" in fd[name]:
-                if fd[name].attrs.get("keypoints_sha1") == sha:
-                    continue
-                logger.warning("Database points of %s in %s were built from other keypoints than those in %s "
-                               "(built from %s): rebuilding them.", name, output, features, fd.attrs["features"])
+            if stored.get(name) == sha:
+                continue
+            if name in stored:
+                logger.warning("Database points of %s in %s were built from other keypoints than those in %s: "
+                               "rebuilding them.", name, output, features)
             todo.append((name, sha))
-        for name, sha in tqdm(todo, desc="database 3D points", disable=not todo):
-            kp = _keypoints(ff, name)
-            write_group(fd, name, {"points3d": view_points(world_xyz(name), kp)}, attrs={"keypoints_sha1": sha})
+        if todo:
+            with atomic_h5(output, rec, "database points file") as out:  # crash-safe: see io.atomic_h5
+                out.fd.attrs["features"] = str(features)
+                if root is not None:
+                    out.fd.attrs["dataset"] = root
+                for name, sha in tqdm(todo, desc="database 3D points"):
+                    kp = _keypoints(ff, name)
+                    write_group(out.fd, name, {"points3d": view_points(world_xyz(name), kp)},
+                                attrs={"keypoints_sha1": sha})
+                    out.tick()
     if todo:
         logger.info("World points of %d database views written to %s (%d already there).", len(todo), output,
                     len(names) - len(todo))

@@ -42,7 +42,7 @@ def ablation(tmp_path_factory, tiny):
     few = {"directions": ["front"], "yaws": [0, 120, 240], "floors": {}}
     pipeline.run_row(dataset, files, out, BL.PR_ROW, {"finetune": ckpt}, gt=None,
                      refine_conf={"render_max_size": 160}, virtual_conf=few)
-    return {"out": out, "ds": ds_dir, "dataset": dataset, "ckpt": ckpt}
+    return {"out": out, "ds": ds_dir, "dataset": dataset, "ckpt": ckpt, "virtual_conf": few}
 
 
 def test_table_has_the_three_configurations_with_positive_times(ablation, tmp_path):
@@ -61,7 +61,7 @@ def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ab
     kwargs = dict(seeds=(0, 1), rows=("Baseline", PV_ROW, BL.PR_ROW), json_path=tmp_path / "noise.json",
                   dataset=ablation["dataset"], checkpoints={"finetune": ablation["ckpt"]},
                   num_retrieved=3, resize_max=320)
-    res = BN.main(ablation["out"], ablation["ds"], **kwargs)
+    res = BN.main(ablation["out"], ablation["ds"], virtual_conf=ablation["virtual_conf"], **kwargs)
     assert "| Baseline | 2 |" in res["table"] and f"| {BL.PR_ROW} | 2 |" in res["table"]
     assert f"| {BL.PR_ROW} |" in res["differences"] and "| Baseline |" not in res["differences"]
     noise_dir = ablation["out"] / "ransac-noise"

@@ -90,7 +90,8 @@ def test_whitened_retrieval_ranks_real_and_virtual_views_together(env, va, tmp_p
     # whitened cosines are centred: no min_score cut, every other database view (real or virtual) is ranked
     assert sorted(retrieved) == sorted(set(db) - {query})
     with pytest.raises(ValueError, match="at least 2"):
-        pairs_from_retrieval.main(va["glob"], pairs, 1, query_list=[query], db_list=[va["virtual"]], whiten=True)
+        pairs_from_retrieval.main(va["glob"], tmp_path / "one.txt", 1, query_list=[query], db_list=[va["virtual"]],
+                                  whiten=True)
 
 
 def test_pose_refinement_brings_a_perturbed_pose_back(env, va):

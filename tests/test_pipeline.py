@@ -14,7 +14,7 @@ from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.geometry import pose_error
 from pipelines import inloc as inloc_pipeline
 
-from conftest import TINY_SEED, TINY_SETTINGS, copy_outputs
+from conftest import TINY_SEED, TINY_SETTINGS
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,7 @@ def test_pipeline_writes_hloc_files_and_eval(baseline, tiny):
     assert res["all"]["num_queries"] == len(dataset.query_names())
 
 
-def test_query_at_a_cutout_pose_is_localized(tiny, baseline, tmp_path):
+def test_query_at_a_cutout_pose_is_localized(tiny, tmp_path):
     """A database cutout used as a query comes out at its own pose (5 cm, 1 deg)."""
     src = InLocDataset(tiny)
     db_name = [n for n in src.database_names() if n.endswith("_0.jpg")][3]
@@ -56,9 +56,8 @@ def test_query_at_a_cutout_pose_is_localized(tiny, baseline, tmp_path):
     cv2.imwrite(str(root / query), cv2.imread(str(tiny / db_name)))
     io.write_intrinsics(root / "queries_with_intrinsics.txt", {query: camera})
     io.write_poses(root / "query_poses.txt", {query.split("/")[-1]: T_true})
-    # the database's features, global descriptors and fitted model are the baseline's (the same images): the
-    # pipeline extracts the new query only
-    copy_outputs(baseline[0], tmp_path / "out", "*feats-*")
+    # (the baseline's database files are not copied in: they record the other dataset root, and the pipeline
+    # refuses files made for another dataset)
     res = inloc_pipeline.run(root, tmp_path / "out", **{**TINY_SETTINGS, "num_retrieved": 3})
     results = io.read_poses(next((tmp_path / "out").glob("*_baseline.txt")))
     dt, dr = pose_error(results["DUC1_IMG_9999.JPG"], T_true)

@@ -225,9 +225,9 @@ def test_pairs_from_retrieval_never_pairs_an_image_with_itself(tmp_path):
     assert len(pairs) == 20 and all(q != r for q, r in pairs)
     assert pairs[0] == (names[0], names[1]) and pairs[4] == (names[1], names[0])
     with pytest.raises(KeyError, match="db/9.jpg"):
-        pairs_from_retrieval.main(path, tmp_path / "p.txt", 2, query_list=["db/9.jpg"])
+        pairs_from_retrieval.main(path, tmp_path / "p2.txt", 2, query_list=["db/9.jpg"])
     with pytest.raises(ValueError, match="No database name"):
-        pairs_from_retrieval.main(path, tmp_path / "p.txt", 2, db_prefix="nothing/")
+        pairs_from_retrieval.main(path, tmp_path / "p3.txt", 2, db_prefix="nothing/")
 
 
 @pytest.fixture(scope="module")

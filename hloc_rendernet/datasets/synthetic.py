@@ -97,6 +97,17 @@ Queries
     noise_sigma             Gaussian sensor noise (8-bit levels, at the internal resolution).
     blur_sigma              extra Gaussian blur (pixels of the internal resolution).
     vignetting              relative darkening at the image corners.
+What real scans have (all off except in the ``inloc`` preset; the exact geometry of the other presets is why a
+rendered view is nearly a real one there)
+    registration_error      (translation std m, rotation std degrees), per axis: P_after_GICP in the alignment
+                            file is the true world_from_scan composed with this rigid error in the scan's frame,
+                            so the world 3D of every cutout pixel is off by it; the queries' ground truth is exact.
+    depth_noise             (absolute m, relative) std of the range noise along each XYZcut ray.
+    scan_max_range          no return (NaN in XYZcut) beyond this range, m (0: unlimited).
+    missing_dark            (luma threshold 0..255 of the exact render, probability): no return on dark surfaces.
+    missing_random          probability of a missing return anywhere (speckle dropouts).
+    scan_exposure           (min, max) gain of a scan's RGB, log-uniform, one draw per scan.
+    scan_white_balance      std of a scan's per-channel log gains.
 Overlaps
     overlap_grid, overlap_min, overlap_depth_tol
 ScanNet sequences
@@ -104,6 +115,30 @@ ScanNet sequences
     scannet_step (metres between frames)
 Output
     jpeg_quality
+
+The inloc preset
+----------------
+Built from InLoc's published facts (Taira et al., CVPR 2018; the RenderNet paper's setup), before any VA row
+was run on it; where a value departs from InLoc's, the reason is given.
+
+- Scale. The paper's InLoc has 4,680 database cutouts (36 per scan: 12 yaws x pitch -30/0/30, as here) and 356
+  queries, and hloc retrieves the top 40: 0.85% of the database. ``scans_per_floor`` 36 gives 72 scans and
+  2,592 cutouts (top-40 = 1.5% of them; the ``benchmark`` preset's 576 made it 6.9%), ``queries_per_floor`` 60
+  gives 120 queries. Cutouts are 512 x 384 (InLoc's are 1600 x 1200): generation, extraction and disk scale
+  with the pixels, and the queries are resized to 640 px for XFeat anyway.
+- Retrieval ambiguity as InLoc has it: DUC1 and DUC2 are university floors of many alike offices along
+  corridors with the same furniture, posters and wall finishes in many rooms. ``rooms_per_floor`` 20 along one
+  corridor, ``texture_repeat_prob`` 0.6 (0.35 elsewhere): most materials and posters recur in other rooms.
+- What real scans have. InLoc's cutouts come from a terrestrial laser scanner; each scan was registered to the
+  building by GICP (``P_after_GICP``), which leaves an error of a few centimetres and tenths of a degree:
+  ``registration_error`` (0.03 m, 0.3 degrees) per axis. Laser returns are noisy (``depth_noise`` 5 mm + 0.2%) and
+  missing on glass (windows: already NaN), dark (``missing_dark``: luma < 35 dropped with probability 0.8) and
+  distant surfaces (``scan_max_range`` 15 m), with speckle dropouts (``missing_random`` 0.5%). Scans were taken
+  at different times and under different light: ``scan_exposure`` (0.7, 1.4), ``scan_white_balance`` 0.04.
+- Queries. InLoc's are iPhone 7 photos (4032 x 3024) taken in between the scans, often several metres from any
+  of them: ``query_min_scan_dist`` 2 m to every scan, ``query_max_scan_dist`` 4 m to the nearest one (beyond
+  that the scale change defeats a single-scale detector).
+- Evaluation: InLoc's leaderboard thresholds, (0.25 m, 10 deg) / (0.5 m, 10 deg) / (1 m, 10 deg).
 """
 
 from __future__ import annotations
@@ -124,6 +159,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import scipy.io
+from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from .. import logger
@@ -165,6 +201,19 @@ _COMMON = {
     "scannet_step": 0.3,
     "jpeg_quality": 92,
 }
+# What real scans have (off but in the inloc preset; see the module docstring). Added after generator version 3:
+# a dataset's marker records them only when they are on, so the datasets of the earlier presets, whose bytes
+# they do not change, keep their markers.
+SCAN_KNOBS_OFF = {
+    "registration_error": (0.0, 0.0),
+    "depth_noise": (0.0, 0.0),
+    "scan_max_range": 0.0,
+    "missing_dark": (0.0, 0.0),
+    "missing_random": 0.0,
+    "scan_exposure": (1.0, 1.0),
+    "scan_white_balance": 0.0,
+}
+_COMMON.update(SCAN_KNOBS_OFF)
 
 PRESETS = {
     # For tests: a few seconds.
@@ -212,6 +261,29 @@ PRESETS = {
                   "scannet_rooms": 5,
                   "scannet_color_size": (640, 480),
                   "scannet_depth_size": (320, 240)},
+    # InLoc's proportions (see "The inloc preset" in the module docstring for the facts behind each value).
+    "inloc": {**_COMMON,
+              "rooms_per_floor": 20,
+              "scans_per_floor": 36,
+              "scan_spacing": 3.0,
+              "cutout_size": (512, 384),
+              "texture_repeat_prob": 0.6,
+              "queries_per_floor": 60,
+              "query_render_size": (1008, 756),
+              "query_min_scan_dist": 2.0,
+              "query_max_scan_dist": 4.0,
+              "registration_error": (0.03, 0.3),
+              "depth_noise": (0.005, 0.002),
+              "scan_max_range": 15.0,
+              "missing_dark": (35.0, 0.8),
+              "missing_random": 0.005,
+              "scan_exposure": (0.7, 1.4),
+              "scan_white_balance": 0.04,
+              "scannet_scenes": 4,
+              "scannet_frames": 60,
+              "scannet_rooms": 5,
+              "scannet_color_size": (640, 480),
+              "scannet_depth_size": (320, 240)},
 }
 
 # Floor styles: DUC1 has large rooms, DUC2 narrow corridors and small rooms.
@@ -1627,19 +1699,34 @@ def _fast_mat_compression():
         mio5.zlib = old
 
 
+def _replace_atomically(path: Path, data: bytes):
+    """Write data under a temporary name, then rename: a killed run never leaves half a file under path."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
 def savemat_deterministic(path: Path, data: dict):
     """scipy.io.savemat (compressed) with a fixed header text, so files are byte-identical."""
     buf = _io.BytesIO()
     scipy.io.savemat(buf, data, do_compression=True)
     raw = bytearray(buf.getvalue())
     raw[:116] = _MAT_HEADER[:116].ljust(116, b" ")
-    Path(path).write_bytes(bytes(raw))
+    _replace_atomically(Path(path), bytes(raw))
+
+
+def _write_image(path: Path, image: np.ndarray, params=()):
+    """cv2's encoder chosen by path's suffix, written atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ok, buf = cv2.imencode(path.suffix, np.ascontiguousarray(image), list(params))
+    if not ok:
+        raise OSError(f"Could not encode {path}")
+    _replace_atomically(path, buf.tobytes())
 
 
 def _write_jpg(path: Path, rgb: np.ndarray, quality: int):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]):
-        raise OSError(f"Could not write {path}")
+    _write_image(path, rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
 
 
 def _write_cutout(path: Path, rgb: np.ndarray, xyz_scan: np.ndarray, quality: int):
@@ -1656,6 +1743,63 @@ def alignment_text(scan_id: str, world_from_scan: np.ndarray) -> str:
     lines = [f"{BUILDING}_trans_{scan_id}.txt", "After general icp:"] + _fmt_matrix(np.eye(4)) \
         + ["P_after_GICP:"] + _fmt_matrix(world_from_scan)
     return "\n".join(lines) + "\n"
+
+
+def registered_alignment(world_from_scan: np.ndarray, knobs: dict, seed: int, floor: str, scan_id: str) -> np.ndarray:
+    """P_after_GICP as a real registration gives it: the true world_from_scan composed with a rigid error in the
+    scan's own frame (``registration_error`` = (translation std in m, rotation std in degrees), per axis), so that
+    world = P_after_GICP @ XYZcut is off by that error while the queries' ground truth stays exact."""
+    t_std, r_std = knobs["registration_error"]
+    if t_std == 0 and r_std == 0:
+        return world_from_scan
+    rng = _rng(seed, floor, "registration", scan_id)
+    R = Rotation.from_rotvec(rng.normal(0.0, np.radians(r_std), 3)).as_matrix()
+    return world_from_scan @ pose_matrix(R, rng.normal(0.0, t_std, 3))
+
+
+def scan_measurement(rgb: np.ndarray, xyz_scan: np.ndarray, knobs: dict, seed: int, floor: str, scan_id: str,
+                     yaw: int, pitch: int) -> tuple[np.ndarray, np.ndarray]:
+    """What a real scanner adds to an exact cutout: rgb (H, W, 3) uint8 gets the scan's exposure and white
+    balance (``scan_exposure``, ``scan_white_balance``: one draw per scan, as a scanner's camera sets them per
+    station); xyz_scan (H, W, 3) float64 (NaN where no hit) gets range noise (``depth_noise`` = (absolute m,
+    relative) std along the ray) and missing returns (NaN): beyond ``scan_max_range`` m, on dark surfaces
+    (``missing_dark`` = (luma threshold of the exact render, drop probability)) and at random
+    (``missing_random``). Returns the new (rgb, xyz_scan); with every knob off, the inputs unchanged."""
+    gain_range, wb_std = knobs["scan_exposure"], knobs["scan_white_balance"]
+    if tuple(gain_range) != (1.0, 1.0) or wb_std:
+        look = _rng(seed, floor, "scan-look", scan_id)
+        gain = np.exp(look.uniform(*np.log(gain_range)))
+        wb = np.exp(look.normal(0.0, wb_std, 3))
+        lin = (rgb.astype(np.float32) / 255) ** 2.2 * np.float32(gain) * wb.astype(np.float32)
+        out_rgb = np.rint(np.clip(lin, 0, 1) ** np.float32(1 / 2.2) * 255).astype(np.uint8)
+    else:
+        out_rgb = rgb
+    abs_std, rel_std = knobs["depth_noise"]
+    max_range, (dark_luma, dark_prob), p_random = knobs["scan_max_range"], knobs["missing_dark"], knobs["missing_random"]
+    if not (abs_std or rel_std or max_range or dark_prob or p_random):
+        return out_rgb, xyz_scan
+    rng = _rng(seed, floor, "scan-depth", scan_id, yaw, pitch)
+    dist = np.linalg.norm(xyz_scan, axis=-1)
+    xyz = xyz_scan
+    if abs_std or rel_std:
+        noisy = dist + rng.standard_normal(dist.shape) * np.hypot(abs_std, rel_std * dist)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            xyz = xyz_scan * (np.maximum(noisy, 1e-3) / dist)[..., None]
+    missing = np.zeros(dist.shape, bool)
+    if max_range:
+        missing |= dist > max_range
+    if dark_prob:
+        luma = rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+        missing |= (luma < dark_luma) & (rng.random(dist.shape) < dark_prob)
+    if p_random:
+        missing |= rng.random(dist.shape) < p_random
+    return out_rgb, np.where(missing[..., None], np.nan, xyz)
+
+
+def _save_npz_atomically(path: Path, **arrays):
+    buf = _io.BytesIO()
+    np.savez(buf, **arrays)
+    _replace_atomically(path, buf.getvalue())
 
 
 def _pmap(fn, items, workers: int, desc: str):
@@ -1675,12 +1819,23 @@ def _generate_floor(scene: Scene, knobs: dict, root: Path, workers: int):
     poses_list = scene.query_poses()
     logger.info(f"{floor}: {len(poses_list)} query poses sampled in {time.perf_counter() - t0:.1f} s.")
 
+    # Each query's and cutout's by-products go to a resume cache once its files are written, so that a killed
+    # run resumes where it stopped (main removes the cache when the dataset is complete).
+    cache = root / RESUME_DIR / floor
+    cache.mkdir(parents=True, exist_ok=True)
+
     # Queries first, so the cutouts' overlaps can be computed as they are rendered.
     def do_query(i):
+        done = cache / f"query-{i:04d}.npz"
+        if done.exists():
+            with np.load(done) as z:
+                return z["xyz"], int(z["n"])
         out = render_query(scene, i)
         _write_jpg(root / QUERY_DIR / f"{floor}_IMG_{i + 1:04d}.JPG", out["image"], q)
         xyz = out["coarse_xyz"].reshape(-1, 3)
-        return xyz[np.isfinite(xyz).all(1)], len(xyz)
+        xyz = xyz[np.isfinite(xyz).all(1)]
+        _save_npz_atomically(done, xyz=xyz, n=len(out["coarse_xyz"].reshape(-1, 3)))
+        return xyz, len(out["coarse_xyz"].reshape(-1, 3))
 
     (root / QUERY_DIR).mkdir(parents=True, exist_ok=True)
     results = _pmap(do_query, range(len(poses_list)), workers, f"{floor} queries")
@@ -1696,20 +1851,29 @@ def _generate_floor(scene: Scene, knobs: dict, root: Path, workers: int):
     align_dir = root / "database" / "alignments" / floor / "transformations"
     align_dir.mkdir(parents=True, exist_ok=True)
     for sid, T in scene.scans:
-        (align_dir / f"{BUILDING}_trans_{sid}.txt").write_text(alignment_text(sid, T))
+        P = registered_alignment(T, knobs, scene.seed, floor, sid)
+        (align_dir / f"{BUILDING}_trans_{sid}.txt").write_text(alignment_text(sid, P))
         (root / "database" / "cutouts" / floor / sid).mkdir(parents=True, exist_ok=True)
     jobs = [(sid, T, yaw, pitch) for sid, T in scene.scans for yaw in CUTOUT_YAWS for pitch in CUTOUT_PITCHES]
 
     def do_cutout(job):
         sid, T, yaw, pitch = job
+        name = cutout_name(floor, sid, yaw, pitch)
+        done = cache / f"cutout-{sid}_{yaw}_{pitch}.npy"
+        if done.exists():
+            return name, np.load(done)
         pose = cutout_pose(T, yaw, pitch)
         out = _render(scene, cam, pose, moved=False)
         S = invert_pose(T)
         xyz = out["xyz"] @ S[:3, :3].T + S[:3, 3]
+        rgb, xyz = scan_measurement(out["rgb"], xyz, knobs, scene.seed, floor, sid, yaw, pitch)
         xyz = np.round(xyz / XYZ_QUANT) * XYZ_QUANT
-        name = cutout_name(floor, sid, yaw, pitch)
-        _write_cutout(root / name, out["rgb"], xyz, q)
+        _write_cutout(root / name, rgb, xyz, q)
+        # overlaps with the exact depth: query_overlaps.txt is the ground truth of what the cutout sees
         ov = _overlaps(pts, qidx, n_total, cam, pose, out["depth"], knobs["overlap_depth_tol"])
+        buf = _io.BytesIO()
+        np.save(buf, ov)
+        _replace_atomically(done, buf.getvalue())
         return name, ov
 
     overlaps = _pmap(do_cutout, jobs, workers, f"{floor} cutouts")
@@ -1844,6 +2008,8 @@ def _generate_scannet(knobs: dict, seed: int, root: Path, workers: int):
         def do_frame(i, scene=scene, poses=poses, base=base, name=name, cam_c=cam_c, cam_d=cam_d,
                      dw=dw, dh=dh, look=look):
             T = poses[i]
+            if (base / "pose" / f"{i}.txt").exists():  # written last: the frame is complete
+                return
             col = _render(scene, cam_c, T)
             rgb = np.rint(_phone_look(col["rgb"], _rng(seed, "scannet", name, "look", i), look)).astype(np.uint8)
             dep = _render(scene, cam_d, T)
@@ -1852,9 +2018,8 @@ def _generate_scannet(knobs: dict, seed: int, root: Path, workers: int):
             z = dep["depth"] * zdir
             z_mm = np.where(np.isfinite(z), np.clip(np.round(z * 1000), 0, 65535), 0).astype(np.uint16)
             _write_jpg(base / "color" / f"{i}.jpg", rgb, knobs["jpeg_quality"])
-            if not cv2.imwrite(str(base / "depth" / f"{i}.png"), z_mm):
-                raise OSError(f"Could not write {base / 'depth' / f'{i}.png'}")
-            (base / "pose" / f"{i}.txt").write_text("\n".join(_fmt_matrix(invert_pose(T))) + "\n")
+            _write_image(base / "depth" / f"{i}.png", z_mm)
+            _replace_atomically(base / "pose" / f"{i}.txt", ("\n".join(_fmt_matrix(invert_pose(T))) + "\n").encode())
 
         _pmap(do_frame, range(len(poses)), workers, f"scannet {name}")
 
@@ -1865,14 +2030,17 @@ def _generate_scannet(knobs: dict, seed: int, root: Path, workers: int):
 
 MARKER = "synthetic.json"
 PARTIAL_MARKER = "synthetic.partial.json"
+RESUME_DIR = ".synthetic-resume"  # per-item by-products of an unfinished run (removed when complete)
 _OUTPUTS = ("database", "query", "scannet", "query_poses.txt", "queries_with_intrinsics.txt",
-            "query_overlaps.txt", MARKER, PARTIAL_MARKER)
+            "query_overlaps.txt", MARKER, PARTIAL_MARKER, RESUME_DIR)
 
 
 def _marker(name: str, seed: int, knobs: dict) -> dict:
+    config = {k: v for k, v in knobs.items()
+              if k not in SCAN_KNOBS_OFF or tuple(np.ravel(v)) != tuple(np.ravel(SCAN_KNOBS_OFF[k]))}
     return json.loads(json.dumps({"generator": "hloc_rendernet.datasets.synthetic",
                                   "version": GENERATOR_VERSION, "preset": name, "seed": int(seed),
-                                  "config": knobs}))
+                                  "config": config}))
 
 
 def _read_json(path: Path):
@@ -1910,7 +2078,7 @@ def _clear(output: Path):
 def main(output, preset="demo", seed: int = 0, overwrite: bool = False, workers: int | None = None) -> Path:
     """Generate the dataset into ``output`` (returns it); a no-op if it is already there.
 
-    preset: ``tiny`` | ``demo`` | ``benchmark``, or a dict of knobs overriding ``base``.
+    preset: ``tiny`` | ``demo`` | ``benchmark`` | ``inloc``, or a dict of knobs overriding ``base``.
     Refuses to write into a non-empty directory that is not an output of the same
     (preset, seed) unless ``overwrite``; with ``overwrite`` only the generator's own entries
     (database/, query/, scannet/, the root text files and markers) are deleted first.
@@ -1929,11 +2097,14 @@ def main(output, preset="demo", seed: int = 0, overwrite: bool = False, workers:
             f"{output} is not empty and is not a synthetic dataset of preset {name!r} with seed {seed}; "
             "choose another directory or pass --overwrite (overwrite=True) to replace the generator's "
             "files in it.")
-    if state != "empty":
+    # an unfinished run of the very same preset, seed and knobs resumes: each item's files are written atomically
+    # and its resume-cache entry after them, so what is cached is complete and identical to a fresh run's
+    resume = state == "ours" and not overwrite and _read_json(output / PARTIAL_MARKER) == marker
+    if state != "empty" and not resume:
         _clear(output)
     output.mkdir(parents=True, exist_ok=True)
     (output / PARTIAL_MARKER).write_text(json.dumps(marker, indent=1, sort_keys=True) + "\n")
-    logger.info(f"Generating the synthetic dataset ({name}, seed {seed}) in {output}.")
+    logger.info(f"{'Resuming' if resume else 'Generating'} the synthetic dataset ({name}, seed {seed}) in {output}.")
 
     all_queries, all_poses, all_overlaps, counts = [], {}, [], {}
     start = time.perf_counter()
@@ -1954,6 +2125,7 @@ def main(output, preset="demo", seed: int = 0, overwrite: bool = False, workers:
     qcam = query_camera()
     write_intrinsics(output / "queries_with_intrinsics.txt", {n: qcam for n in all_queries})
     (output / "query_overlaps.txt").write_text("".join(line + "\n" for line in all_overlaps))
+    shutil.rmtree(output / RESUME_DIR, ignore_errors=True)
     (output / MARKER).write_text(json.dumps(marker, indent=1, sort_keys=True) + "\n")
     (output / PARTIAL_MARKER).unlink()
     logger.info(f"Synthetic dataset written to {output}: {counts}")

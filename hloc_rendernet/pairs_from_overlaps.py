@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from . import logger
+from . import logger, provenance
 from .io import FormatError, require_file, write_pairs
 
 
@@ -53,9 +53,22 @@ def oracle_pairs(overlaps: dict[str, list[tuple[str, float]]], num_matched: int,
     return pairs
 
 
+def record(overlaps: Path, num_matched: int, query_list, db_list, min_overlap: float) -> dict:
+    """The provenance record of an oracle pairs file (its sidecar)."""
+    return provenance.make_record("pairs_from_overlaps", {"num_matched": num_matched, "min_overlap": min_overlap}, {
+        "overlaps": provenance.file_identity(overlaps),
+        "queries": None if query_list is None else provenance.names_sha256(query_list),
+        "db": None if db_list is None else provenance.names_sha256(db_list)})
+
+
 def main(overlaps: Path, output: Path, num_matched: int, query_list=None, db_list=None,
-         min_overlap: float = 0.0) -> Path:
-    """Write the oracle pairs of every query (of query_list, default all queries of the overlaps file)."""
+         min_overlap: float = 0.0, overwrite: bool = False) -> Path:
+    """Write the oracle pairs of every query (of query_list, default all queries of the overlaps file); an
+    existing file of the same record is reused, of another refused unless overwrite, not ours always."""
+    rec = record(overlaps, num_matched, query_list, db_list, min_overlap)
+    if provenance.prepare(output, rec, overwrite, "pairs file") == "reuse":
+        logger.info("Reusing the oracle pairs in %s.", output)
+        return Path(output)
     table = read_overlaps(overlaps)
     if query_list is not None:
         unknown = [q for q in query_list if q not in table]
@@ -66,6 +79,7 @@ def main(overlaps: Path, output: Path, num_matched: int, query_list=None, db_lis
     if not pairs:
         raise ValueError(f"No oracle pair: no query of {overlaps} overlaps any database image")
     write_pairs(output, pairs)
+    provenance.write_record(output, rec)
     logger.info("Wrote %d oracle pairs (top %d by overlap) to %s.", len(pairs), num_matched, output)
     return Path(output)
 
@@ -76,5 +90,6 @@ if __name__ == "__main__":
     parser.add_argument("--output", type=Path, required=True)
     parser.add_argument("--num_matched", type=int, default=40)
     parser.add_argument("--min_overlap", type=float, default=0.0)
+    parser.add_argument("--overwrite", action="store_true", help="replace an oracle pairs file of ours made otherwise")
     args = parser.parse_args()
-    main(args.overlaps, args.output, args.num_matched, min_overlap=args.min_overlap)
+    main(args.overlaps, args.output, args.num_matched, min_overlap=args.min_overlap, overwrite=args.overwrite)

@@ -29,7 +29,7 @@ import shutil
 from pathlib import Path
 
 from hloc_rendernet import (build_virtual_db, evaluate, extract_features, extract_global, localize, logger,
-                            match_features, pairs_from_retrieval, provenance, train)
+                            match_features, pairs_from_overlaps, pairs_from_retrieval, provenance, train)
 from hloc_rendernet import virtual_views as vv
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import list_h5_names
@@ -60,6 +60,11 @@ ROWS = {
     "VA (RenderNet, learned RenderNet_G)": {"mode": "rendernet", "checkpoint": "finetune", "pr": False,
                                             "build": {"rendernet_global": "rendernet_g"}, "tag": "-g"},
     "Baseline (per-view hypotheses)": {"mode": None, "checkpoint": None, "pr": False},
+    # the stock Baseline's matching and pooled PnP on perfect retrieval: the num_retrieved cutouts that see most of
+    # each query (query_overlaps.txt of a generated dataset; pairs_from_overlaps). Its gap to the Baseline is what
+    # retrieval costs the Baseline (issue 13: the preset is tuned with the Baseline and this row only).
+    "Baseline (oracle retrieval)": {"mode": None, "checkpoint": None, "pr": False, "pairs": "oracle",
+                                    "pnp": "stock"},
 }
 PAPER_ROWS = ("Baseline", "VA (RenderImageNet)", "VA (RenderNet)", "VA + PR (full RenderNet)",
               "VA (RenderNet w/o local)", "VA (RenderNet w/o finetune)")  # the paper's Table II
@@ -181,8 +186,9 @@ def localize_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, ch
     OUTPUTS/virtual, built or reused); returns ``results``. loc_conf: over :func:`localization_conf`."""
     spec = ROWS[row]
     loc_conf = {**localization_conf(row), **(loc_conf or {})}
-    if spec["mode"] is None:  # a baseline with our localize: the baseline's own pairs, features and matches
-        return localize.main(dataset.root, files["pairs"], files["features"], files["matches"], results,
+    if spec["mode"] is None:  # a baseline with our localize: the baseline's features and matches
+        pairs = oracle_pairs(dataset, files, outputs, overwrite) if spec.get("pairs") == "oracle" else files["pairs"]
+        return localize.main(dataset.root, pairs, files["features"], files["matches"], results,
                              dataset=dataset, conf={**loc_conf, "fallback_to_retrieved": fallback},
                              overwrite=overwrite)
     ckpt = checkpoints.get(spec["checkpoint"])
@@ -197,7 +203,22 @@ def localize_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, ch
 def localization_conf(row: str) -> dict:
     """The localize conf a row runs with: localize_inloc's pooled PnP for the stock Baseline, the VA rows' PnP
     (:data:`VA_LOCALIZATION`) for every other row."""
-    return {**localize.confs["inloc"], **(VA_LOCALIZATION if ROWS[row] is not None else {})}
+    stock = ROWS[row] is None or ROWS[row].get("pnp") == "stock"
+    return {**localize.confs["inloc"], **({} if stock else VA_LOCALIZATION)}
+
+
+def oracle_pairs(dataset: InLocDataset, files: dict, outputs: Path, overwrite: bool = False) -> Path:
+    """The oracle retrieval's pairs (pairs_from_overlaps: the num_retrieved cutouts that see most of each query),
+    matched into the baseline's matches file (a pair's matches depend on its two images only)."""
+    overlaps = Path(dataset.root) / "query_overlaps.txt"
+    if not overlaps.exists():
+        raise FileNotFoundError(f"the oracle retrieval row needs {overlaps} (the generator's ground truth of "
+                                "retrieval; the real InLoc has none)")
+    pairs = Path(outputs) / f"pairs-query-oracle{files['num_retrieved']}.txt"
+    pairs_from_overlaps.main(overlaps, pairs, files["num_retrieved"], query_list=files["query_names"],
+                             db_list=files["db_names"], overwrite=overwrite)
+    match_features.main(match_features.confs[files["matcher"]], pairs, files["features"], matches=files["matches"])
+    return pairs
 
 
 def refinement_conf(files: dict, refine_conf: dict | None = None) -> dict:

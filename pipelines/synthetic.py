@@ -26,6 +26,7 @@ SETTINGS = {
     "tiny": {"resize_max": 320, "num_retrieved": 10},
     "demo": {"resize_max": 480, "num_retrieved": 20},
     "benchmark": {"resize_max": 640, "num_retrieved": 40},
+    "inloc": {"resize_max": 640, "num_retrieved": 40},
 }
 # Training size per preset, over confs/train_cpu.yaml (pretraining on DATA/scannet, fine-tuning on the
 # database cutouts); the CPU minutes are what a 2-core machine takes.
@@ -37,6 +38,9 @@ TRAIN = {
     "benchmark": {"train": {"epochs": 3, "pairs_per_epoch": 400, "batch_size": 4, "val_pairs": 24},
                   "finetune": {"epochs": 2, "pairs_per_epoch": 400},
                   "cache": {"max_frames": 700}},  # all 576 cutouts (~1.5 MB each): no re-reading of XYZcut
+    "inloc": {"train": {"epochs": 3, "pairs_per_epoch": 400, "batch_size": 4, "val_pairs": 24},
+              "finetune": {"epochs": 2, "pairs_per_epoch": 400},
+              "cache": {"max_frames": 2700}},  # all 2,592 cutouts (~4 GB): no re-reading of XYZcut
 }
 
 

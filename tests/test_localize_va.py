@@ -9,7 +9,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from hloc_rendernet import build_virtual_db as B
-from hloc_rendernet import io, localize, match_features, pairs_from_retrieval
+from hloc_rendernet import io, localize, match_features, pairs_from_overlaps, pairs_from_retrieval
 from hloc_rendernet.build_virtual_db import RenderImageNet
 from hloc_rendernet.geometry import pixel_rays, pose_error
 from hloc_rendernet.pose_refinement import PoseRefiner
@@ -196,5 +196,11 @@ def test_ablation_writes_every_row(tiny, tiny_baseline_of, tmp_path, monkeypatch
         assert all(len(row[k]) == 3 for k in ("DUC1", "DUC2", "all"))
     table = (out / "ablation.md").read_text()
     assert all(f"| {r} |" in table for r in pipeline.ROWS)
+    # the oracle row retrieved the 3 cutouts that see most of each query, with the stock Baseline's pooled PnP
+    overlaps = pairs_from_overlaps.read_overlaps(tiny / "query_overlaps.txt")
+    oracle = io.parse_retrieval(out / "pairs-query-oracle3.txt")
+    assert oracle and all(oracle[q] == [n for n, _ in overlaps[q][:3]] for q in oracle)
+    (logs,) = out.glob(f"*_{pipeline.row_slug('Baseline (oracle retrieval)')}.txt_logs.json")
+    assert json.loads(logs.read_text())["conf"]["hypotheses"] == "pooled"
     # the virtual views of each mode went into their own copies of the features; the baseline's are untouched
     assert not any(n.startswith("virtual/") for n in io.list_h5_names(next(out.glob("feats-*.h5"))))

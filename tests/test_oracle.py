@@ -6,8 +6,8 @@ from hloc_rendernet import pairs_from_overlaps
 from hloc_rendernet.io import FormatError, parse_retrieval
 
 
-def test_oracle_pairs_are_the_most_overlapping_views(tiny_dataset_of, tmp_path):
-    data = tiny_dataset_of(0)
+def test_oracle_pairs_are_the_most_overlapping_views(tiny, tmp_path):
+    data = tiny
     table = pairs_from_overlaps.read_overlaps(data / "query_overlaps.txt")
     out = pairs_from_overlaps.main(data / "query_overlaps.txt", tmp_path / "pairs.txt", 3)
     retrieved = parse_retrieval(out)

@@ -10,6 +10,8 @@ import scipy.io
 from hloc_rendernet.datasets import synthetic
 from hloc_rendernet.datasets.inloc import InLocDataset, read_alignment
 
+from conftest import TINY_SEED
+
 SCANS_ON = {"base": "tiny", "registration_error": (0.03, 0.3), "depth_noise": (0.005, 0.002),
             "scan_max_range": 4.0, "missing_dark": (60.0, 0.8), "missing_random": 0.01,
             "scan_exposure": (0.6, 1.6), "scan_white_balance": 0.05}
@@ -29,8 +31,8 @@ def _same_tree(a, b) -> list[str]:
     return diff
 
 
-def test_scan_knobs_off_keep_the_earlier_markers(tiny_dataset_of):
-    marker = json.loads((tiny_dataset_of(0) / synthetic.MARKER).read_text())
+def test_scan_knobs_off_keep_the_earlier_markers(tiny):
+    marker = json.loads((tiny / synthetic.MARKER).read_text())
     assert not set(synthetic.SCAN_KNOBS_OFF) & set(marker["config"])
     inloc = synthetic._marker("inloc", 0, synthetic.resolve_preset("inloc")[1])
     assert set(synthetic.SCAN_KNOBS_OFF) <= set(inloc["config"])
@@ -45,11 +47,11 @@ def test_inloc_preset_has_inloc_proportions():
 
 @pytest.fixture(scope="module")
 def scanned(tmp_path_factory):
-    return synthetic.main(tmp_path_factory.mktemp("scans") / "dataset", preset=SCANS_ON, seed=0)
+    return synthetic.main(tmp_path_factory.mktemp("scans") / "dataset", preset=SCANS_ON, seed=TINY_SEED)
 
 
-def test_registration_error_moves_the_alignment_only(scanned, tiny_dataset_of):
-    exact = tiny_dataset_of(0)
+def test_registration_error_moves_the_alignment_only(scanned, tiny):
+    exact = tiny
     for floor in synthetic.FLOORS:
         for path in sorted((exact / "database/alignments" / floor / "transformations").glob("*.txt")):
             P_true = read_alignment(path)
@@ -61,8 +63,8 @@ def test_registration_error_moves_the_alignment_only(scanned, tiny_dataset_of):
     assert (scanned / "query_poses.txt").read_text() == (exact / "query_poses.txt").read_text()
 
 
-def test_missing_returns_noise_and_exposure(scanned, tiny_dataset_of):
-    exact = tiny_dataset_of(0)
+def test_missing_returns_noise_and_exposure(scanned, tiny):
+    exact = tiny
     names = InLocDataset(exact).database_names()
     nan_exact = nan_scanned = 0
     gains = {}
@@ -88,8 +90,8 @@ def test_missing_returns_noise_and_exposure(scanned, tiny_dataset_of):
     assert cam["width"] == synthetic.PRESETS["tiny"]["cutout_size"][0]
 
 
-def test_killed_generation_resumes_to_the_same_bytes(tmp_path, tiny_dataset_of, monkeypatch):
-    fresh = tiny_dataset_of(0)
+def test_killed_generation_resumes_to_the_same_bytes(tmp_path, tiny, monkeypatch):
+    fresh = tiny
     out = tmp_path / "dataset"
     calls = {"n": 0}
     overlaps = synthetic._overlaps
@@ -102,7 +104,7 @@ def test_killed_generation_resumes_to_the_same_bytes(tmp_path, tiny_dataset_of, 
 
     monkeypatch.setattr(synthetic, "_overlaps", dying)
     with pytest.raises(KeyboardInterrupt):
-        synthetic.main(out, preset="tiny", seed=0, workers=1)
+        synthetic.main(out, preset="tiny", seed=TINY_SEED, workers=1)
     assert (out / synthetic.PARTIAL_MARKER).exists() and (out / synthetic.RESUME_DIR).exists()
     monkeypatch.setattr(synthetic, "_overlaps", overlaps)
     measured = {"n": 0}
@@ -113,7 +115,7 @@ def test_killed_generation_resumes_to_the_same_bytes(tmp_path, tiny_dataset_of, 
         return measurement(*args, **kwargs)
 
     monkeypatch.setattr(synthetic, "scan_measurement", counting)
-    synthetic.main(out, preset="tiny", seed=0, workers=1)
+    synthetic.main(out, preset="tiny", seed=TINY_SEED, workers=1)
     assert not (out / synthetic.RESUME_DIR).exists()
     assert _same_tree(fresh, out) == []
     # the 25 cutouts finished before the kill were not rendered again

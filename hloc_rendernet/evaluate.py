@@ -247,7 +247,8 @@ def write_json(path: Path, name: str, res: dict, thresholds=DEFAULT_THRESHOLDS, 
                              f"{thresholds_text(trec['values'])}: one file never mixes the two. Evaluate "
                              f"with thresholds {old['name']!r} (--thresholds {old['name']}), or write to "
                              "another file (--json) or outputs folder")
-    if provenance.prepare(path, rec, overwrite, "evaluation file") == "new":
+    # recompute=False: under overwrite the rows of other runs against the same ground truth are kept
+    if provenance.prepare(path, rec, overwrite, "evaluation file", recompute=False) == "new":
         rows = {}  # absent, or ours of another ground truth replaced under overwrite
     rows[name] = to_json_row(res)
     provenance.write_text(path, json.dumps({THRESHOLDS_KEY: trec, **rows}, indent=2), rec)

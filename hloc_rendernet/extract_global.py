@@ -153,8 +153,8 @@ def load_or_fit(conf: dict, model_path: Path, db_inputs: Sequence, overwrite: bo
     """
     model = GlobalModel(conf["model"])
     model.fitted_on = fitted_on
-    if record is not None and provenance.prepare(model_path, record, overwrite, "fitted global model") == "new":
-        overwrite = True  # absent, or ours and replaced
+    if record is not None:  # "new": absent, or ours and deleted (refit); "reuse": load it
+        overwrite = provenance.prepare(model_path, record, overwrite, "fitted global model") == "new"
     if model_path.exists() and not overwrite:
         loaded = GlobalModel.load(model_path)
         if loaded.conf != model.conf:

@@ -196,7 +196,8 @@ def match_from_paths(conf: dict, pairs_path: Path, match_path: Path, feature_pat
     rec = record(conf, feature_path_q, feature_path_ref)
     if match_path.exists():
         old = provenance.check_owned(match_path, "match_features", "matches file")
-        if old.get("conf_hash") == rec["conf_hash"] and made_from(old, feature_path_q, feature_path_ref) is None:
+        if not overwrite and old.get("conf_hash") == rec["conf_hash"] \
+                and made_from(old, feature_path_q, feature_path_ref) is None:
             state = "reuse"  # the same, or made before build_virtual_db added to the features: re-recorded below
         else:
             state = provenance.prepare(match_path, rec, overwrite, "matches file")

@@ -27,6 +27,12 @@ by someone: it is not ours any more.
   items inside a file, e.g. names already in features.h5, happens only then);
 - our record of the same step, different: with ``overwrite`` the file (and its sidecar) is deleted and ``"new"``
   returned, else :class:`ProvenanceError`, one line naming the file, the first difference and what to do;
+- ``overwrite`` recomputes a file of ours whatever its record, as hloc's steps do under ``overwrite`` (an HDF5 file
+  is identified by its record, not its content, so this is the way to redo one that was damaged): it is deleted
+  and ``"new"`` returned, once per process. A file this process made under the same record is reused: a pipeline
+  reaches a file through several steps (the features through the baseline and each VA row) and must not redo it
+  each time. ``recompute=False`` keeps a file of ours with an equal record even under overwrite (eval.json, which
+  gathers rows of several runs: its rows are what is recomputed);
 - no record, a record of another step, or content edited since: :class:`ProvenanceError` always, even with
   ``overwrite``: a file we cannot prove we wrote is never deleted, overwritten or appended to.
 """
@@ -240,37 +246,61 @@ def remove(path: Path):
             p.unlink()
 
 
-def prepare(path: Path, record: dict, overwrite: bool = False, what: str = "file") -> str:
-    """"new" or "reuse" for writing ``path`` with ``record``, deleting our differing file under overwrite; raises
-    ProvenanceError otherwise (see the module docstring)."""
-    path = Path(path)
-    if not path.exists():
-        if sidecar(path).exists():  # a sidecar without its file: left by a deletion
-            sidecar(path).unlink()
-        return "new"
-    old = check_owned(path, record["step"], what)
-    if same(old, record):
-        return "reuse"
+# Files this process made (or is making) under a record: {resolved path: record hash}; see prepare's overwrite.
+_made: dict[str, str] = {}
+
+
+def _key(path: Path) -> str:
+    return str(Path(path).resolve())
+
+
+def made_here(path: Path, record: dict) -> bool:
+    """Whether this process made ``path`` under ``record`` (after a :func:`prepare` that returned "new")."""
+    return _made.get(_key(path)) == record_hash(record)
+
+
+def _keep(path: Path, old: dict, record: dict, overwrite: bool, recompute: bool) -> bool:
+    return same(old, record) and (not overwrite or not recompute or made_here(path, record))
+
+
+def _refusal(path: Path, old: dict, record: dict, what: str) -> ProvenanceError:
     diff = first_difference(_compared(old), _compared(record)) or "the conf hash differs"
-    if not overwrite:
-        raise ProvenanceError(f"{what} {path} was made by {record['step']} with other inputs ({diff}): {HOW}")
-    remove(path)
+    return ProvenanceError(f"{what} {path} was made by {record['step']} with other inputs ({diff}): {HOW}")
+
+
+def prepare(path: Path, record: dict, overwrite: bool = False, what: str = "file", recompute: bool = True) -> str:
+    """"new" or "reuse" for writing ``path`` with ``record``; under overwrite our file is deleted and recomputed
+    (once per process; not if ``recompute`` is False and its record is equal); raises ProvenanceError otherwise
+    (see the module docstring)."""
+    path = Path(path)
+    if path.exists():
+        old = check_owned(path, record["step"], what)
+        if _keep(path, old, record, overwrite, recompute):
+            return "reuse"
+        if not same(old, record) and not overwrite:
+            raise _refusal(path, old, record, what)
+        remove(path)
+    elif sidecar(path).exists():  # a sidecar without its file: left by a deletion
+        sidecar(path).unlink()
+    _made[_key(path)] = record_hash(record)
     return "new"
 
 
 def prepare_all(paths: list[Path], record: dict, overwrite: bool = False, what: str = "file") -> str:
     """:func:`prepare` of files written together (e.g. results and their logs): "reuse" only if all are; every
     file is checked before any is deleted."""
-    present = [Path(p) for p in paths if Path(p).exists()]
+    paths = [Path(p) for p in paths]
+    present = [p for p in paths if p.exists()]
     olds = [check_owned(p, record["step"], what) for p in present]
-    if len(present) == len(paths) and all(same(o, record) for o in olds):
+    if len(present) == len(paths) and all(_keep(p, o, record, overwrite, True) for p, o in zip(present, olds)):
         return "reuse"
     for p, old in zip(present, olds):
         if not same(old, record) and not overwrite:
-            diff = first_difference(_compared(old), _compared(record)) or "the conf hash differs"
-            raise ProvenanceError(f"{what} {p} was made by {record['step']} with other inputs ({diff}): {HOW}")
-    for p in present:
-        remove(p)
+            raise _refusal(p, old, record, what)
+    for p in paths:
+        if p.exists() or sidecar(p).exists():
+            remove(p)
+        _made[_key(p)] = record_hash(record)
     return "new"
 
 

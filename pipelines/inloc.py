@@ -108,7 +108,7 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = D
     loc_conf = {"fallback_to_retrieved": gt is None}
     record = localize.record(dataset_dir, pairs, features, matches, {**localize.confs["inloc"], **loc_conf}) \
         if steps.backend == "own" else None
-    if localized_already(results, pairs, features, matches, record):
+    if not overwrite and localized_already(results, pairs, features, matches, record):  # overwrite: redone
         logger.info("Reusing %s: it localizes every query of %s with the same inputs.", results, pairs)
     else:
         steps.localize_baseline(dataset_dir, pairs, features, matches, results, dataset=dataset, conf=loc_conf,

@@ -41,6 +41,13 @@ def test_record_refuse_reuse_overwrite(tmp_path):
     msg = _one_line(e)
     assert str(path) in msg and "conf.k was 1, now 2" in msg and "--overwrite" in msg
     assert provenance.prepare(path, b, overwrite=True) == "new" and not path.exists()
+    # overwrite recomputes a file of ours with an equal record too (once per process: what this process made under
+    # the record is reused), except where the caller keeps it (recompute=False: eval.json's rows of other runs)
+    provenance.write_text(path, "hello\n", b)
+    assert provenance.prepare(path, b, overwrite=True) == "reuse"
+    provenance._made.clear()  # as in another process
+    assert provenance.prepare(path, b, overwrite=True, recompute=False) == "reuse" and path.exists()
+    assert provenance.prepare(path, b, overwrite=True) == "new" and not path.exists()
     # another step's file, a file without a record and an edited file: refused even with overwrite
     provenance.write_text(path, "hello\n", a)
     with pytest.raises(ProvenanceError, match="written by hloc_rendernet's step, not by other"):

@@ -2,7 +2,7 @@
 
     python -m hloc_rendernet.figures --dataset DIR --vdb OUT/virtual/rendernet-finetune --output OUT/fig4.png \\
         [--queries N | --query NAME ...] [--logs OUT/..._va-rendernet.txt_logs.json] \\
-        [--pairs ... --matches ... --features ... --global_features ...]
+        [--pairs ... --matches ... --features ... --global_features ...] [--overwrite]
 
 One row per query, three panels: ``[virtual view | query | real view]`` (the query in the middle, so that its
 matches to both views are drawn as lines that cross no other panel). The virtual view is shown as its projected
@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 import torch
 
-from . import build_virtual_db, evaluate, logger, pairs_from_retrieval
+from . import build_virtual_db, evaluate, logger, pairs_from_retrieval, provenance
 from .extract_features import read_image
 from .geometry import pose_error, pose_matrix, qvec_to_rotmat, reprojection_inliers
 from .io import list_h5_names, open_h5, parse_retrieval, read_matches, read_poses, require_file
@@ -228,8 +228,12 @@ def select_queries(retrieval: dict[str, list[str]], queries: list[str] | None, n
 def main(dataset_dir: Path | None, vdb: Path, output: Path, queries: list[str] | None = None,
          num_queries: int | None = None, pairs: Path | None = None, matches: Path | None = None,
          features: Path | None = None, global_features: Path | None = None, geometry: Path | None = None,
-         logs: Path | None = None, conf: dict | None = None, dataset=None, gt: Path | None = None) -> Path:
+         logs: Path | None = None, conf: dict | None = None, dataset=None, gt: Path | None = None,
+         overwrite: bool = False) -> Path:
     """Write the figure of a VA row's folder ``vdb`` (``OUT/virtual/<mode>-<checkpoint>``) to output (PNG).
+
+    output carries a provenance sidecar (:func:`record`): an existing output of ours is redrawn (a figure of
+    another record only with overwrite), a file without our record (a user's PNG) is refused before any work.
 
     The row's files are found in vdb unless given (pairs-query-va*.txt, matches*.h5, feats*.h5,
     global-feats*.h5, virtual-geometry.h5); logs: the localization logs (default: :func:`find_logs` in
@@ -265,6 +269,8 @@ def main(dataset_dir: Path | None, vdb: Path, output: Path, queries: list[str] |
 
     if gt is None and (Path(getattr(dataset, "root", "")) / "query_poses.txt").is_file():
         gt = Path(dataset.root) / "query_poses.txt"
+    rec = record(vdb, gt, conf["thresholds"])
+    provenance.prepare(output, rec, overwrite, "figure")  # before the drawing: a user's file is never replaced
     truth = {n.split("/")[-1]: T for n, T in read_poses(gt).items()} if gt is not None else {}
     _, thresholds = evaluate.resolve_thresholds(conf["thresholds"])
 
@@ -347,8 +353,15 @@ def main(dataset_dir: Path | None, vdb: Path, output: Path, queries: list[str] |
     output.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(output), canvas):
         raise OSError(f"could not write the figure to {output}")
+    provenance.write_record(output, rec)
     logger.info("Figure of %d queries written to %s.", len(chosen), output)
     return output
+
+
+def record(vdb: Path, gt: Path | None, thresholds) -> dict:
+    """The provenance record of a figure: a report redrawn on every run (the record proves the file is ours)."""
+    return provenance.make_record("figures", {"thresholds": thresholds},
+                                  {"vdb": str(vdb), "gt": provenance.file_identity(gt)})
 
 
 if __name__ == "__main__":
@@ -366,8 +379,11 @@ if __name__ == "__main__":
     parser.add_argument("--gt", type=Path, help="ground-truth poses (default: DATASET/query_poses.txt if present)")
     parser.add_argument("--thresholds", choices=sorted(evaluate.THRESHOLD_SETS), default=evaluate.DEFAULT_THRESHOLDS,
                         help="the thresholds the captions judge poses by (default: InLoc's)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a figure of ours of another record (never a file without our record)")
     args = parser.parse_args()
     main(args.dataset, args.vdb, args.output, queries=args.query, num_queries=args.queries, pairs=args.pairs,
          matches=args.matches, features=args.features, global_features=args.global_features,
          geometry=args.geometry, logs=args.logs, gt=args.gt,
-         conf={"device": args.device, "whiten_reg": args.whiten_reg, "thresholds": args.thresholds})
+         conf={"device": args.device, "whiten_reg": args.whiten_reg, "thresholds": args.thresholds},
+         overwrite=args.overwrite)

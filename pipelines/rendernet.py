@@ -292,6 +292,16 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
         raise ValueError(f"unknown ablation rows {unknown} (known: {list(ROWS)})")
     gt = inloc.find_gt(dataset_dir, gt)
     backend = inloc_kwargs.pop("backend", None)  # the baseline's steps; VA / PR use ours on the same files
+    # the reports this run rewrites at its end: a user's ablation.md / fig4.png is refused before any work
+    outputs.mkdir(parents=True, exist_ok=True)
+    table_rec = provenance.guard(outputs / "ablation.md", "ablation_table", {"gt": provenance.file_identity(gt)},
+                                 conf={"thresholds": thresholds}, overwrite=overwrite,
+                                 what="ablation table") if gt is not None else None
+    with_fig = bool({"VA (RenderNet)", "VA + PR (full RenderNet)"} & set(rows))
+    if with_fig:  # a user's fig4.png is never replaced
+        from hloc_rendernet import figures
+        provenance.prepare(outputs / "fig4.png", figures.record(row_dir(outputs, "VA (RenderNet)"), gt, thresholds),
+                           overwrite, "figure")
     results = {}
     if "Baseline" in rows:
         results["Baseline"] = inloc.run(dataset_dir, outputs, gt, row="Baseline", backend=backend,
@@ -311,21 +321,12 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
                                    virtual_conf, thresholds, strict, overwrite)
     if gt is not None:
         table = evaluate.markdown_table({r: v for r, v in results.items() if v is not None}, thresholds)
-        record = provenance.guard(outputs / "ablation.md", "ablation_table", {"gt": provenance.file_identity(gt)},
-                                  conf={"thresholds": thresholds}, overwrite=overwrite, what="ablation table")
-        provenance.write_text(outputs / "ablation.md", table + "\n", record)
+        provenance.write_text(outputs / "ablation.md", table + "\n", table_rec)
         print(table)
-    if {"VA (RenderNet)", "VA + PR (full RenderNet)"} & set(rows):  # Fig. 4 of the paper, from the VA row's folder
-        from hloc_rendernet import figures
+    if with_fig:  # Fig. 4 of the paper, from the VA row's folder (figures.main checks and records fig4.png)
         try:
-            fig = outputs / "fig4.png"
-            record = provenance.guard(fig, "figures", {"vdb": str(row_dir(outputs, "VA (RenderNet)")),
-                                                       "gt": provenance.file_identity(gt)},
-                                      conf={"thresholds": thresholds}, overwrite=overwrite,
-                                      what="figure")  # a user's fig4.png is never replaced
-            figures.main(dataset_dir, row_dir(outputs, "VA (RenderNet)"), fig, dataset=dataset,
-                         gt=gt, conf={"thresholds": thresholds})
-            provenance.write_record(fig, record)
+            figures.main(dataset_dir, row_dir(outputs, "VA (RenderNet)"), outputs / "fig4.png", dataset=dataset,
+                         gt=gt, conf={"thresholds": thresholds}, overwrite=overwrite)
         except provenance.ProvenanceError:
             raise
         except Exception as e:  # a by-product: never lose the table for it

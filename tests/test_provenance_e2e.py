@@ -113,30 +113,68 @@ def _checkpoint(path, global_dim, seed):
     return save_checkpoint(path, net, {"model": net.conf}, TEACHERS)
 
 
-def test_other_checkpoint_refused_then_rebuilt(runs, level_ds, tmp_path):
-    """Obs. 2: a VA row with checkpoint A, then B into the same folder: refused naming the checkpoint; overwrite
-    rebuilds the virtual views and records B."""
-    out = tmp_path / "out"
+@pytest.fixture(scope="module")
+def va_run(runs, level_ds, tmp_path_factory):
+    """Obs. 2: a VA row with checkpoint A, then B into the same folder (refused), then B with overwrite."""
+    tmp = tmp_path_factory.mktemp("va")
+    out = tmp / "out"
     shutil.copytree(runs["b"], out)  # the baseline's files at resize_max 160, reused (a copy keeps their records)
     dim = GlobalModel.load(out / "global-feats-xfeat-vlad-model.npz").dim
-    ck_a, ck_b = _checkpoint(tmp_path / "A.pt", dim, 0), _checkpoint(tmp_path / "B.pt", dim, 1)
+    ck_a, ck_b = _checkpoint(tmp / "A.pt", dim, 0), _checkpoint(tmp / "B.pt", dim, 1)
     kw = {"rows": (VA,), "virtual_conf": FEW_VIEWS, "resize_max": 160, **KW}
     rn_pipeline.run(level_ds, out, checkpoints={"finetune": ck_a}, **kw)
     vdir = rn_pipeline.row_dir(out, VA)
-    geometry = vdir / "virtual-geometry.h5"
-    sha_a, sha_b = provenance.checkpoint_identity(ck_a), provenance.checkpoint_identity(ck_b)
-    assert provenance.read_record(geometry)["inputs"]["checkpoint"] == sha_a
-    row_a = _eval(out)[VA]
+    res = {"out": out, "vdir": vdir, "a": ck_a, "b": ck_b, "kw": kw,
+           "record_a": provenance.read_record(vdir / "virtual-geometry.h5"), "row_a": _eval(out)[VA]}
     with pytest.raises(ProvenanceError) as e:
         rn_pipeline.run(level_ds, out, checkpoints={"finetune": ck_b}, **kw)
-    msg = _refusal(e)
-    assert str(geometry) in msg and f"inputs.checkpoint was {sha_a[:40]}" in msg and sha_b[:20] in msg
-    assert provenance.read_record(geometry)["inputs"]["checkpoint"] == sha_a and _eval(out)[VA] == row_a
+    res["refusal"] = _refusal(e)
+    res["record_refused"] = provenance.read_record(vdir / "virtual-geometry.h5")
+    res["row_refused"] = _eval(out)[VA]
     rn_pipeline.run(level_ds, out, checkpoints={"finetune": ck_b}, overwrite=True, **kw)
+    return res
+
+
+def test_other_checkpoint_refused_then_rebuilt(va_run):
+    """Obs. 2: refused naming the virtual geometry and its checkpoint input; overwrite rebuilds the virtual views
+    and records B."""
+    vdir, geometry = va_run["vdir"], va_run["vdir"] / "virtual-geometry.h5"
+    sha_a, sha_b = provenance.checkpoint_identity(va_run["a"]), provenance.checkpoint_identity(va_run["b"])
+    assert va_run["record_a"]["inputs"]["checkpoint"] == sha_a
+    msg = va_run["refusal"]
+    assert str(geometry) in msg and f"inputs.checkpoint was {sha_a[:40]}" in msg and sha_b[:20] in msg
+    assert va_run["record_refused"] == va_run["record_a"] and va_run["row_refused"] == va_run["row_a"]
     assert provenance.read_record(geometry)["inputs"]["checkpoint"] == sha_b
-    report = provenance.read_record(vdir / "virtual-db-report.json")
-    assert report["inputs"]["checkpoint"] == sha_b
+    assert provenance.read_record(vdir / "virtual-db-report.json")["inputs"]["checkpoint"] == sha_b
     for name in ("feats-xfeat-n4096-r160.h5", "global-feats-xfeat-vlad.h5"):  # the copies record build B only
         derived = provenance.read_record(vdir / name)["derived"]
         assert [d["inputs"]["checkpoint"] for d in derived] == [sha_b]
-    assert set(_eval(out)) >= {"Baseline", VA}  # the baseline's row is kept beside the rebuilt one
+    assert set(_eval(va_run["out"])) >= {"Baseline", VA}  # the baseline's row is kept beside the rebuilt one
+    assert provenance.read_record(va_run["out"] / "fig4.png")["step"] == "figures"
+
+
+@pytest.mark.parametrize("name", ["results", "ablation.md", "fig4.png", "virtual/rendernet-finetune/virtual-db-report.json",
+                                  "inloc-cutout-poses.json"])
+def test_user_files_refused_and_left_byte_identical(va_run, level_ds, name, tmp_path):
+    """Obs. 6: a user's file named like one of the pipeline's outputs is refused (one line naming it), even with
+    overwrite, and left as it was."""
+    out = va_run["out"]
+    path = next(out.glob("*_va-rendernet.txt")) if name == "results" else out / name
+    assert provenance.read_state(path)[1] == "ok" or name == "inloc-cutout-poses.json"  # ours before the swap
+    aside = tmp_path / "aside"
+    aside.mkdir()
+    moved = [p for p in (path, provenance.sidecar(path)) if p.exists()]
+    for p in moved:
+        shutil.move(p, aside / p.name)
+    mine = bytes(range(256)) + b"the user's own file\n"
+    path.write_bytes(mine)
+    try:
+        with pytest.raises(ProvenanceError) as e:
+            rn_pipeline.run(level_ds, out, checkpoints={"finetune": va_run["b"]}, overwrite=True, **va_run["kw"])
+        msg = str(e.value)
+        assert "\n" not in msg and str(path) in msg and "never overwritten" in msg
+        assert path.read_bytes() == mine and not provenance.sidecar(path).exists()
+    finally:
+        path.unlink()
+        for p in moved:
+            shutil.move(aside / p.name, p)

@@ -408,8 +408,22 @@ def _recover_entry(name: str, image_path: str, mat_path: str) -> dict:
     return entry
 
 
+POSE_CACHE_STEP = "cutout_poses"  # the step name of the cache's provenance record
+
+
+def pose_cache_record() -> dict:
+    """The provenance record a pose cache holds (its ``provenance`` key: the file is our own JSON, and several
+    processes merge into it, so the record lives inside it rather than in a sidecar with a content hash)."""
+    from ..provenance import make_record
+    return make_record(POSE_CACHE_STEP, {"method_version": POSE_METHOD_VERSION}, {})
+
+
 class _PoseCache:
-    """Recovered cutout poses of one dataset root in a JSON file (shared by roots), flushed in batches."""
+    """Recovered cutout poses of one dataset root in a JSON file (shared by roots), flushed in batches.
+
+    The file carries a provenance record (:func:`pose_cache_record`): a file of that name without it (a user's, or
+    one of an older version of this package) is refused (:class:`provenance.ProvenanceError`), never read or
+    overwritten. Entries of another POSE_METHOD_VERSION are dropped and recomputed (a cache of ours)."""
 
     def __init__(self, path: Optional[Path], root: Path):
         self.path, self.root = (Path(path) if path else None), str(root)
@@ -420,12 +434,22 @@ class _PoseCache:
             self.entries = dict(self._read().get(self.root, {}))
 
     def _read(self) -> dict:
+        """The cache's datasets (of this method version), after checking the file is ours."""
+        from ..provenance import ProvenanceError
         try:
             data = json.loads(self.path.read_text())
-            return data["datasets"] if data.get("version") == POSE_METHOD_VERSION else {}
-        except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
-            logger.warning("Ignoring unreadable cutout pose cache %s: %s", self.path, e)
-            return {}
+            record = data.get("provenance") if isinstance(data, dict) else None
+            step = record.get("step") if isinstance(record, dict) else None
+            why = "has no hloc_rendernet provenance record" if step is None else f"holds a record of {step}"
+        except (OSError, ValueError) as e:
+            step, why = None, f"is not a readable JSON file ({type(e).__name__}: {e})"
+        if step != POSE_CACHE_STEP:
+            raise ProvenanceError(f"cutout pose cache {self.path} exists but {why} (not written by this package's "
+                                  "InLocDataset): it is never overwritten; move it away or use another --outputs "
+                                  "(cache) folder")
+        if data.get("version") != POSE_METHOD_VERSION or not isinstance(data.get("datasets"), dict):
+            return {}  # ours, of another pose recovery: recomputed
+        return data["datasets"]
 
     def get(self, name: str, mat_path: Path) -> Optional[dict]:
         entry = self.entries.get(name)
@@ -455,7 +479,8 @@ class _PoseCache:
         datasets[self.root] = merged
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"version": POSE_METHOD_VERSION, "datasets": datasets}))
+        tmp.write_text(json.dumps({"version": POSE_METHOD_VERSION, "provenance": pose_cache_record(),
+                                   "datasets": datasets}))
         os.replace(tmp, self.path)
         self.dirty, self.last_flush = 0, time.time()
 

@@ -1,6 +1,6 @@
 """Distillation training of RenderNet (section III.B of the RenderNet paper), and fine-tuning on a database.
 
-    python -m hloc_rendernet.train --conf confs/train_cpu.yaml --output outputs/train [--resume]
+    python -m hloc_rendernet.train --conf confs/train_cpu.yaml --output outputs/train [--resume] [--overwrite]
     python -m hloc_rendernet.train --conf confs/train_cpu.yaml --finetune datasets/demo   # + fine-tuning
 
 A training pair is a *target* posed frame and ``num_sources`` nearby *source* frames. The sources' colours,
@@ -76,6 +76,13 @@ log, all readable with ``torch.load(weights_only=True)``; ``--resume`` continues
 gives, on CPU, the same parameters as an uninterrupted run. ``train.max_steps`` stops a stage early (after that
 many steps in total) without changing what the steps are, which is what interrupting a run means.
 
+Run folders. ``train_conf.yaml`` carries a provenance sidecar (:func:`run_record`: the conf without the keys
+that do not change what the steps are, :data:`RESUME_FREE`, and the identity of the init checkpoint and global
+model files it names). A run folder of another record is refused, resumed or started over alike
+(:class:`provenance.ProvenanceError`, one line with the first key that differs), unless ``overwrite``
+(``--overwrite``), which deletes the run's checkpoints, logs and fitted teacher and starts it over; a folder
+with checkpoints but no record of ours is never touched. The same record: resumed (``--resume``) or started over.
+
 Devices. CUDA when available (``train.device: auto``), with mixed precision (``torch.autocast`` float16 +
 ``GradScaler``) when ``train.amp``; CPU otherwise (float32). Rendering runs on the same device.
 
@@ -134,7 +141,7 @@ import torch.nn.functional as F
 import yaml
 from tqdm import tqdm
 
-from . import logger
+from . import logger, provenance
 from .datasets.scannet import list_scenes, resize_nearest
 from .extract_features import read_image
 from .extract_global import names_tag
@@ -775,7 +782,7 @@ def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: 
     ckpt_path = stage_dir / CHECKPOINT
     state = None
     if resume and ckpt_path.exists():
-        state = load_checkpoint(ckpt_path, names)  # a teacher mismatch raises here, before any work
+        state = _check_resume(stage, conf, ckpt_path)
         logger.info("Resuming %s from %s (step %d).", stage, ckpt_path, state["step"])
     elif ckpt_path.exists():
         logger.warning("%s exists: starting the %s stage over (pass resume=True / --resume to continue).",
@@ -932,10 +939,76 @@ def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: 
     return ckpt_path
 
 
-def main(conf: dict, output_dir, resume: bool = False, finetune_dir=None) -> Path:
+# conf keys that do not change what the steps compute: a run may be resumed with other values of these
+RESUME_FREE = (("train", "max_steps"), ("train", "num_threads"), ("train", "progress"), ("train", "checkpoint_every"),
+               ("cache", "max_frames"))
+RUN_CONF = "train_conf.yaml"
+RUN_FILES = (CHECKPOINT, BEST, LOG, GLOBAL_TEACHER)  # what a stage writes into its folder
+
+
+def run_record(conf: dict) -> dict:
+    """The provenance record of a training run (its folder's train_conf.yaml): the conf without
+    :data:`RESUME_FREE`, and the identities of the files the conf names (the init checkpoint, global models)."""
+    kept = copy.deepcopy(conf)
+    for section, key in RESUME_FREE:
+        kept.get(section, {}).pop(key, None)
+    files = {"finetune.init": conf["finetune"]["init"], "finetune.global_model_path":
+             conf["finetune"]["global_model_path"], "teachers.global.model_path": conf["teachers"]["global"].get(
+                 "model_path")}
+    return provenance.make_record("train", kept, {k: provenance.file_identity(Path(v)) if v and Path(v).is_file()
+                                                  else v for k, v in files.items()})
+
+
+def _check_resume(stage: str, conf: dict, ckpt_path: Path) -> dict:
+    """The checkpoint a stage resumes from, after the checks that say what is wrong most precisely (teachers,
+    architecture)."""
+    state = load_checkpoint(ckpt_path, _teacher_names(conf))  # a teacher mismatch raises here, before any work
+    arch = _architecture(conf)
+    if _checkpoint_architecture(state) != arch:
+        raise ValueError(f"{stage}: cannot resume from {ckpt_path}: it is a {_checkpoint_architecture(state)!r} "
+                         f"checkpoint, the conf trains model.architecture {arch!r}")
+    return state
+
+
+def prepare_run(conf: dict, output_dir: Path, stages: list[str], resume: bool, overwrite: bool) -> tuple[dict, bool]:
+    """(the run's record, resume) for training into output_dir: an existing run of another record is refused
+    (resumed: after the teacher and architecture checks of its checkpoints) unless overwrite, which deletes its
+    files and starts over; a folder with checkpoints and no record of ours is refused always."""
+    record = run_record(conf)
+    marker = output_dir / RUN_CONF
+    ours = [output_dir / s / f for s in STAGES for f in RUN_FILES if (output_dir / s / f).exists()]
+    if not marker.exists() and not ours:
+        return record, resume
+    if not marker.exists():
+        raise provenance.ProvenanceError(f"training run {output_dir} holds {ours[0].relative_to(output_dir)} but no "
+                                         f"{RUN_CONF} with an hloc_rendernet provenance record: it is never "
+                                         "overwritten; move it away or use another --output folder")
+    old = provenance.check_owned(marker, "train", "training run conf")
+    if provenance.same(old, record):
+        return record, resume
+    if not overwrite:
+        if resume:
+            for stage in stages:
+                if (output_dir / stage / CHECKPOINT).exists():
+                    _check_resume(stage, conf, output_dir / stage / CHECKPOINT)
+        diff = provenance.first_difference({"conf": old.get("conf"), "inputs": old.get("inputs")},
+                                           {"conf": record["conf"], "inputs": record["inputs"]})
+        raise provenance.ProvenanceError(f"training run {output_dir} was made with another conf ({diff}): pass "
+                                         "--overwrite (overwrite=True) to start it over with this one, or use "
+                                         "another --output folder")
+    logger.warning("Training run %s was made with another conf: deleting its checkpoints and starting over.",
+                   output_dir)
+    for p in ours:
+        p.unlink()
+    provenance.remove(marker)
+    return record, False
+
+
+def main(conf: dict, output_dir, resume: bool = False, finetune_dir=None, overwrite: bool = False) -> Path:
     """Pretrain (``data.scannet_dir``) and / or fine-tune (``finetune.dataset_dir`` or ``finetune_dir``).
 
-    Returns the last stage's ``checkpoint_last.pt``.
+    Returns the last stage's ``checkpoint_last.pt``. An existing run folder of another conf is refused unless
+    overwrite (see "Run folders" in the module docstring).
     """
     conf = load_conf(conf)
     if finetune_dir is not None:
@@ -946,10 +1019,11 @@ def main(conf: dict, output_dir, resume: bool = False, finetune_dir=None) -> Pat
               if on]
     if not stages:
         raise ValueError("train: nothing to do: set data.scannet_dir (pretraining) and / or finetune.dataset_dir")
+    record, resume = prepare_run(conf, output_dir, stages, resume, overwrite)
     if conf["train"]["num_threads"]:
         torch.set_num_threads(int(conf["train"]["num_threads"]))
     device = _device(conf)
-    (output_dir / "train_conf.yaml").write_text(yaml.safe_dump(conf, sort_keys=False))
+    provenance.write_text(output_dir / RUN_CONF, yaml.safe_dump(conf, sort_keys=False), record)
     lconf = {**conf["teachers"]["local"], "dense": True, "normalize_dense": False}
     local_teacher = get_model(lconf["name"])(lconf).eval().to(device)
     local_teacher.requires_grad_(False)  # frozen (RenderImageNet's feature loss differentiates through it)
@@ -969,6 +1043,8 @@ def _parse_args(argv=None):
                    help="fine-tune on this InLoc-layout database (after pretraining if data.scannet_dir is set)")
     p.add_argument("--scannet", type=Path, default=None, help="override data.scannet_dir")
     p.add_argument("--no-pretrain", action="store_true", help="skip pretraining (fine-tune only)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start over a run folder of another conf (never one without our provenance record)")
     return p.parse_args(argv)
 
 
@@ -979,4 +1055,4 @@ if __name__ == "__main__":
         conf["data"]["scannet_dir"] = str(args.scannet)
     if args.no_pretrain:
         conf["data"]["scannet_dir"] = None
-    print(main(conf, args.output, resume=args.resume, finetune_dir=args.finetune))
+    print(main(conf, args.output, resume=args.resume, finetune_dir=args.finetune, overwrite=args.overwrite))

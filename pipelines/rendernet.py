@@ -242,18 +242,21 @@ def _model_kind(global_model: Path) -> str:
 
 
 def train_checkpoints(dataset_dir: Path, outputs: Path, global_model: Path, overrides: dict | None = None,
-                      render_image_overrides: dict | None = None, which=("pretrain", "finetune", "render_image")) -> dict:
+                      render_image_overrides: dict | None = None, which=("pretrain", "finetune", "render_image"),
+                      overwrite: bool = False) -> dict:
     """Train (or reuse: resumed from the last checkpoint) the networks of the ablation rows; returns
-    {"pretrain", "finetune", "render_image"} -> checkpoint path (the lowest validation loss of each stage)."""
+    {"pretrain", "finetune", "render_image"} -> checkpoint path (the lowest validation loss of each stage).
+    A run folder of another conf is refused unless overwrite (:func:`train.main`); one of the same conf is resumed
+    (bit-identical to training it again), also under overwrite."""
     out = {}
     if {"pretrain", "finetune"} & set(which):
         conf = train_conf(dataset_dir, global_model, overrides)
-        _train(conf, outputs / TRAINED["finetune"][0])
+        _train(conf, outputs / TRAINED["finetune"][0], overwrite)
         out.update({k: trained_checkpoint(outputs, k) for k in ("pretrain", "finetune")})
     if "render_image" in which:
         conf = train_conf(dataset_dir, global_model, _deep_merge(overrides, render_image_overrides),
                           base=RENDER_IMAGE_CONF)
-        _train(conf, outputs / TRAINED["render_image"][0])
+        _train(conf, outputs / TRAINED["render_image"][0], overwrite)
         out["render_image"] = trained_checkpoint(outputs, "render_image")
     return out
 
@@ -266,9 +269,9 @@ def _deep_merge(a: dict | None, b: dict | None) -> dict:
     return out
 
 
-def _train(conf: dict, run_dir: Path):
+def _train(conf: dict, run_dir: Path, overwrite: bool = False):
     """Train, or resume an earlier run in run_dir (a finished one is then only reloaded)."""
-    train.main(conf, run_dir, resume=(run_dir / "pretrain" / train.CHECKPOINT).exists())
+    train.main(conf, run_dir, resume=(run_dir / "pretrain" / train.CHECKPOINT).exists(), overwrite=overwrite)
 
 
 def _best(stage_dir: Path) -> Path:
@@ -314,7 +317,7 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
     missing = tuple(sorted(need - set(checkpoints)))
     if missing:
         checkpoints.update(train_checkpoints(dataset_dir, outputs, files["global_model"], train_overrides,
-                                             which=missing))
+                                             which=missing, overwrite=overwrite))
     for row in rows:
         if ROWS[row] is not None:
             results[row] = run_row(dataset, files, outputs, row, checkpoints, gt, refine_conf, build_conf,

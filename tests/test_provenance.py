@@ -166,3 +166,32 @@ def test_pose_cache_carries_a_record_and_refuses_a_users_file(small, tmp_path):
         assert path.read_text() == mine
     path.write_text(json.dumps({**data, "version": -1}))
     assert inloc_mod._PoseCache(path, small["root"]).entries == {}
+
+
+def test_train_run_folder_of_another_conf_refused_unless_overwrite(tiny_dataset_of, tmp_path, one_torch_thread):
+    """A training run resumed (or started over) with another conf is refused in one line naming the folder and the
+    key; overwrite starts it over; a folder with checkpoints and no record of ours is never touched."""
+    from hloc_rendernet import train as T
+    from test_train import _conf
+    ds = tiny_dataset_of(0)
+    run = tmp_path / "run"
+    T.main(_conf(ds, max_steps=1), run)
+    other = _conf(ds, lr=1e-3)
+    for resume in (True, False):
+        with pytest.raises(ProvenanceError) as e:
+            T.main(other, run, resume=resume)
+        assert str(run) in _one_line(e) and "conf.train.lr was 0.0001, now 0.001" in str(e.value)
+        assert "--overwrite" in str(e.value)
+    last = T.main(other, run, resume=True, overwrite=True)  # started over: 2 steps of the new conf, none resumed
+    assert torch_step(last) == 2 and provenance.read_record(run / T.RUN_CONF)["conf"]["train"]["lr"] == 1e-3
+    user = tmp_path / "user"
+    (user / "pretrain").mkdir(parents=True)
+    (user / "pretrain" / T.CHECKPOINT).write_bytes(b"mine")
+    with pytest.raises(ProvenanceError, match="no train_conf.yaml with an hloc_rendernet provenance record"):
+        T.main(other, user, overwrite=True)
+    assert (user / "pretrain" / T.CHECKPOINT).read_bytes() == b"mine" and not (user / T.RUN_CONF).exists()
+
+
+def torch_step(path) -> int:
+    import torch
+    return int(torch.load(path, weights_only=True)["step"])

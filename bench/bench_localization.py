@@ -44,7 +44,7 @@ import h5py
 import numpy as np
 import torch
 
-from hloc_rendernet import extract_features, localize, match_features
+from hloc_rendernet import extract_features, localize, match_features, provenance
 from hloc_rendernet import pose_refinement as pr
 from hloc_rendernet.build_virtual_db import REPORT_FILE
 from hloc_rendernet.datasets.inloc import InLocDataset
@@ -415,6 +415,7 @@ def main(outputs: Path, dataset_dir: Path | None = None, num_queries: int = 10, 
     dataset: InLocDataset-like, as the pipeline ran with (default ``InLocDataset(dataset_dir, cache_dir=outputs)``).
     """
     outputs = Path(outputs)
+    report = provenance.report_record(json_path, "bench_localization")  # a file not ours: refused before the work
     dataset_dir = Path(dataset_dir) if dataset_dir else outputs / "dataset"
     # by default the checkpoint the pipeline's VA + PR row used (its best, else its last: trained_checkpoint)
     checkpoint = Path(checkpoint) if checkpoint else trained_checkpoint(outputs, "finetune")
@@ -500,8 +501,7 @@ def main(outputs: Path, dataset_dir: Path | None = None, num_queries: int = 10, 
     print(table)
     result = {"meta": meta, "summary": summary, "per_query": per_query, "table": table}
     if json_path is not None:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(result, indent=1, default=float))
+        provenance.write_text(Path(json_path), json.dumps(result, indent=1, default=float), report)
     return result
 
 

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hloc_rendernet import evaluate, localize, logger
+from hloc_rendernet import evaluate, localize, logger, provenance
+from hloc_rendernet import virtual_views as vv
 from hloc_rendernet.build_virtual_db import GEOMETRY_FILE
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import read_poses
@@ -60,7 +61,7 @@ def check_virtual_database(outputs: Path, row: str):
 
 
 def localize_with_seed(dataset, files: dict, outputs: Path, row: str, checkpoints: dict, seed: int,
-                       results: Path) -> Path:
+                       results: Path, virtual_conf: dict | None = None) -> Path:
     """The row's localization with RANSAC seed ``seed`` into results (kept if it was written with that seed and,
     for a PR row, the refinement conf the row uses now)."""
     logs = Path(f"{results}_logs.json")
@@ -77,7 +78,8 @@ def localize_with_seed(dataset, files: dict, outputs: Path, row: str, checkpoint
     if pipeline.ROWS[row] is None:  # the stock Baseline: our localize with localize_inloc's pooled PnP
         return localize.main(dataset.root, files["pairs"], files["features"], files["matches"], results,
                              dataset=dataset, conf=loc_conf)
-    return pipeline.localize_row(dataset, files, outputs, row, checkpoints, results, loc_conf=loc_conf)
+    return pipeline.localize_row(dataset, files, outputs, row, checkpoints, results, loc_conf=loc_conf,
+                                 virtual_conf=virtual_conf)
 
 
 def check_reproduces(pipeline_results: Path, results: Path, tol: float = 1e-6) -> bool | None:
@@ -134,12 +136,15 @@ def difference_table(evals: dict[str, dict[int, dict]], reference: str = "Baseli
 
 
 def main(outputs: Path, dataset_dir: Path, seeds=(0, 1, 2, 3), rows=DEFAULT_ROWS, gt: Path | None = None,
-         json_path: Path | None = None, dataset=None, checkpoints: dict | None = None, **settings) -> dict:
+         json_path: Path | None = None, dataset=None, checkpoints: dict | None = None,
+         virtual_conf: dict | None = None, **settings) -> dict:
     """Localize the rows once per RANSAC seed; returns {"evals": {row: {seed: evaluation}}, "table", "differences"}.
 
     checkpoints: {"pretrain" | "finetune" | "render_image": path} where the run was given its networks (default:
-    those it trained in OUTPUTS); settings: local, global_, matcher, num_retrieved, resize_max of the run."""
+    those it trained in OUTPUTS); virtual_conf: the virtual views conf the run was given (its virtual databases
+    are reused under their provenance records: other views are refused); settings: local, global_, matcher, num_retrieved, resize_max of the run."""
     outputs, dataset_dir = Path(outputs), Path(dataset_dir)
+    report = provenance.report_record(json_path, "bench_ransac_noise")  # a file not ours: refused before the work
     unknown = [r for r in rows if r not in pipeline.ROWS]
     if unknown:
         raise ValueError(f"unknown rows {unknown} (known: {list(pipeline.ROWS)})")
@@ -165,14 +170,14 @@ def main(outputs: Path, dataset_dir: Path, seeds=(0, 1, 2, 3), rows=DEFAULT_ROWS
         for seed in seeds:
             logger.info("Row %r, RANSAC seed %d.", row, seed)
             results = localize_with_seed(dataset, files, outputs, row, checkpoints, seed,
-                                         out_dir / f"{pipeline.row_slug(row)}-seed{seed}.txt")
+                                         out_dir / f"{pipeline.row_slug(row)}-seed{seed}.txt", virtual_conf)
             evals.setdefault(row, {})[seed] = evaluate.evaluate(read_poses(results), truth)
             if seed == localize.confs["inloc"]["ransac_seed"]:
                 check_reproduces(outputs / pipeline.results_name(files, row), results)
     table, differences = noise_table(evals), difference_table(evals)
     print(table, differences, sep="\n\n")
     if json_path is not None:
-        Path(json_path).write_text(json.dumps({"seeds": list(seeds), "evals": evals}, indent=1))
+        provenance.write_text(Path(json_path), json.dumps({"seeds": list(seeds), "evals": evals}, indent=1), report)
     return {"evals": evals, "table": table, "differences": differences}
 
 
@@ -189,6 +194,7 @@ if __name__ == "__main__":
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core box)")
     parser.add_argument("--json", type=Path)
     parser.add_argument("--outputs", type=Path, required=True, help="the ablation folder")
+    parser.add_argument("--virtual_conf", type=Path, help="the virtual views YAML the run was given, if any")
     parser.add_argument("--local", help=f"local features conf of the run (default {inloc.DEFAULTS['local']})")
     parser.add_argument("--global", dest="global_", help=f"its global conf (default {inloc.DEFAULTS['global']})")
     parser.add_argument("--matcher", help=f"its matcher conf (default {inloc.DEFAULTS['matcher']})")
@@ -201,4 +207,5 @@ if __name__ == "__main__":
                                          num_retrieved=args.num_retrieved, resize_max=args.resize_max).items()
                    if v is not None}}
     main(args.outputs, args.dataset, args.seeds, args.rows, args.gt, args.json,
-         checkpoints={"finetune": args.checkpoint} if args.checkpoint else None, **settings)
+         checkpoints={"finetune": args.checkpoint} if args.checkpoint else None,
+         virtual_conf=vv.load_conf(args.virtual_conf) if args.virtual_conf else None, **settings)

@@ -63,6 +63,7 @@ import torch
 import torch.nn.functional as F
 
 from hloc_rendernet import build_virtual_db as bvdb
+from hloc_rendernet import provenance
 from hloc_rendernet import virtual_views as vv
 from hloc_rendernet.build_virtual_db import SourceProvider, default_conf as build_conf
 from hloc_rendernet.datasets.inloc import InLocDataset
@@ -523,6 +524,7 @@ if __name__ == "__main__":
     if args.against:
         parser.error("--against compares on synthetic views: leave out --run")
     args.sizes, args.threads, args.reps = args.sizes or ["640x480", "native"], args.threads or [1, 2], args.reps or 5
+    report = provenance.report_record(args.json, "bench_rendernet")  # a file not ours: refused before the work
     rows, mem = main(args.run, args.data or args.run / "dataset", args.global_name, args.checkpoint,
                      [parse_size(s) for s in args.sizes], args.threads, args.views, args.reps, args.memory_views,
                      args.seed, args.workdir, args.inloc_views, not args.no_speed, not args.no_memory,
@@ -532,6 +534,6 @@ if __name__ == "__main__":
             r["median_s"] = {k: stats(r[k])[0] for k in ("render", "forward", "sampling", "total",
                                                           "render_forward", "teacher")}
             r["inloc_minutes"] = r["median_s"]["total"] * args.inloc_views / 60
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"speed": rows, "memory": mem, "inloc_views": args.inloc_views,
-                                         "torch": torch.__version__, "cuda": torch.cuda.is_available()}, indent=1))
+        provenance.write_text(args.json, json.dumps({"speed": rows, "memory": mem, "inloc_views": args.inloc_views,
+                                                     "torch": torch.__version__, "cuda": torch.cuda.is_available()},
+                                                    indent=1), report)

@@ -54,7 +54,7 @@ import torch
 
 from hloc_rendernet import build_virtual_db as B
 from hloc_rendernet import logger
-from hloc_rendernet import match_features
+from hloc_rendernet import match_features, provenance
 from hloc_rendernet import train as T
 from hloc_rendernet.io import list_h5_names, open_h5, require_file
 from hloc_rendernet.render import render
@@ -427,6 +427,7 @@ if __name__ == "__main__":
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--json", type=Path, help="also write the results here")
     args = parser.parse_args()
+    report = provenance.report_record(args.json, "bench_revision")  # a file not ours: refused before the work
     torch.set_num_threads(args.threads)
     res = main(args.dataset, args.features, args.checkpoint, args.label, args.global_features, args.global_model,
                cache_dir=args.cache_dir, floors=args.floors, max_cutouts=args.max_cutouts,
@@ -435,5 +436,4 @@ if __name__ == "__main__":
                      "local_descriptors": args.local_descriptors}, seed=args.seed)
     print(format_tables(res))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(res, indent=1, default=float))
+        provenance.write_text(args.json, json.dumps(res, indent=1, default=float), report)

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hloc_rendernet import train
+from hloc_rendernet import provenance, train
 from hloc_rendernet.teachers import get_model
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 from hloc_rendernet.teachers.xfeat import network_size
@@ -113,6 +113,7 @@ def main(conf_path: Path = PAPER_CONF, steps: int = 50, warmup: int = 3, batch_s
          distinct: int = 8, seed: int = 0, json_path: Path | None = None) -> dict:
     """Time ``steps`` training steps (after ``warmup``); returns (and writes to json_path) steps_per_s,
     images_per_s, the per-step times and the setting."""
+    report = provenance.report_record(json_path, "bench_train")  # a file not ours: refused before the work
     conf = train.load_conf(conf_path)
     if batch_size:
         conf["train"]["batch_size"] = int(batch_size)
@@ -179,8 +180,7 @@ def main(conf_path: Path = PAPER_CONF, steps: int = 50, warmup: int = 3, batch_s
           f"{result['steps_per_s']:.3f} steps/s, {result['images_per_s']:.1f} images/s over {steps} steps "
           f"(median step {1000 * result['step_s_median']:.0f} ms)")
     if json_path is not None:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(result, indent=1))
+        provenance.write_text(Path(json_path), json.dumps(result, indent=1), report)
     return result
 
 

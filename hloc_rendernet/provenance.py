@@ -329,6 +329,15 @@ def write_text(path: Path, text: str, record: dict):
     write_record(path, record)
 
 
+def report_record(path: Path | None, step: str, what: str = "report") -> dict | None:
+    """The record of a report a tool rewrites on every run (a bench's --json): call it before the work, so that a
+    file without our record, or a report of another tool, is refused before anything runs; write with
+    :func:`write_text`. None for no path."""
+    if path is None:
+        return None
+    return guard(Path(path), step, {}, what=what)
+
+
 def guard(path: Path, step: str, inputs: dict, conf=None, overwrite: bool = False, what: str = "file") -> dict:
     """The record of a report-like file that is rewritten on every run (ablation.md, fig4.png, JSON reports):
     a differing record of ours is refused unless overwrite, a file not ours always. Returns the record to write."""

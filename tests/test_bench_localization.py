@@ -8,6 +8,7 @@ import torch
 
 from bench import bench_localization as BL
 from bench import bench_ransac_noise as BN
+from hloc_rendernet import provenance
 from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.io import write_poses
 from hloc_rendernet.rendernet import RenderNet, save_checkpoint
@@ -43,7 +44,7 @@ def ablation(tmp_path_factory, tiny_dataset_of):
     few = {"directions": ["front"], "yaws": [0, 120, 240], "floors": {}}
     pipeline.run_row(dataset, files, out, BL.PR_ROW, {"finetune": ckpt}, gt=None,
                      refine_conf={"render_max_size": 160}, virtual_conf=few)
-    return {"out": out, "ds": ds_dir, "dataset": dataset, "ckpt": ckpt}
+    return {"out": out, "ds": ds_dir, "dataset": dataset, "ckpt": ckpt, "few": few}
 
 
 def test_table_has_the_three_configurations_with_positive_times(ablation, tmp_path):
@@ -61,7 +62,7 @@ def test_table_has_the_three_configurations_with_positive_times(ablation, tmp_pa
 def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ablation, tmp_path):
     kwargs = dict(seeds=(0, 1), rows=("Baseline", PV_ROW, BL.PR_ROW), json_path=tmp_path / "noise.json",
                   dataset=ablation["dataset"], checkpoints={"finetune": ablation["ckpt"]},
-                  num_retrieved=3, resize_max=320)
+                  virtual_conf=ablation["few"], num_retrieved=3, resize_max=320)
     res = BN.main(ablation["out"], ablation["ds"], **kwargs)
     assert "| Baseline | 2 |" in res["table"] and f"| {BL.PR_ROW} | 2 |" in res["table"]
     assert f"| {BL.PR_ROW} |" in res["differences"] and "| Baseline |" not in res["differences"]
@@ -89,6 +90,8 @@ def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ab
     stale = json.loads(pv_logs.read_text())
     stale["conf"].pop("hypotheses")
     pv_logs.write_text(json.dumps(stale))
+    for p in (pr_logs, pv_logs):  # as a run of ours with the old rule wrote them: with their provenance sidecar
+        provenance.write_record(p, provenance.read_state(p)[0])
     BN.main(ablation["out"], ablation["ds"], **kwargs)
     assert json.loads(pr_logs.read_text())["refinement"]["accept"] == "shared_inliers"
     assert json.loads(pv_logs.read_text())["conf"]["hypotheses"] == "per_view"

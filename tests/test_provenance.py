@@ -195,3 +195,20 @@ def test_train_run_folder_of_another_conf_refused_unless_overwrite(tiny_dataset_
 def torch_step(path) -> int:
     import torch
     return int(torch.load(path, weights_only=True)["step"])
+
+
+def test_bench_reports_refuse_a_file_not_theirs(tmp_path):
+    """A bench's --json: refused before any work when the file is a user's or another tool's report; its own
+    report is rewritten."""
+    from bench import bench_train
+    user = tmp_path / "mine.json"
+    user.write_text('{"mine": 1}')
+    with pytest.raises(ProvenanceError) as e:
+        bench_train.main(steps=0, json_path=user)  # refused at once: no conf is read, no step timed
+    assert str(user) in _one_line(e) and user.read_text() == '{"mine": 1}'
+    ours = tmp_path / "bench.json"
+    rec = provenance.report_record(ours, "bench_train")
+    provenance.write_text(ours, "{}", rec)
+    assert provenance.report_record(ours, "bench_train") == rec  # rewritten on the next run
+    with pytest.raises(ProvenanceError, match="written by hloc_rendernet's bench_train, not by bench_localization"):
+        provenance.report_record(ours, "bench_localization")

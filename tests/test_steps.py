@@ -116,7 +116,8 @@ def test_features_skip_existing_and_overwrite(dataset, tmp_path):
     extract_features.main(XFEAT, root, tmp_path, image_list=db[:3])
     with h5py.File(path, "r") as fd:
         assert fd[db[0]].attrs.get("marker") == 1 and db[2] in fd
-    extract_features.main(XFEAT, root, tmp_path, image_list=db[:1], overwrite=True)  # same record: reused
+    # same record, made by this process: reused (another process would recompute it under overwrite)
+    extract_features.main(XFEAT, root, tmp_path, image_list=db[:1], overwrite=True)
     with h5py.File(path, "r") as fd:
         assert fd[db[0]].attrs.get("marker") == 1
     # another conf (as_half) is refused, then replaces the file with overwrite

@@ -74,6 +74,9 @@ def localize_with_seed(dataset, files: dict, outputs: Path, row: str, checkpoint
                 and written["conf"].get("hypotheses", "pooled") == hypotheses):
             return results
         logger.info("%s was written with other settings: localizing again.", results.name)
+        for path in (results, logs):  # ours (their records say so), replaced; a file not ours is refused here
+            provenance.check_owned(path, "localize", "results file")
+            provenance.remove(path)
     loc_conf = {"ransac_seed": seed}
     if pipeline.ROWS[row] is None:  # the stock Baseline: our localize with localize_inloc's pooled PnP
         return localize.main(dataset.root, files["pairs"], files["features"], files["matches"], results,
@@ -141,8 +144,9 @@ def main(outputs: Path, dataset_dir: Path, seeds=(0, 1, 2, 3), rows=DEFAULT_ROWS
     """Localize the rows once per RANSAC seed; returns {"evals": {row: {seed: evaluation}}, "table", "differences"}.
 
     checkpoints: {"pretrain" | "finetune" | "render_image": path} where the run was given its networks (default:
-    those it trained in OUTPUTS); virtual_conf: the virtual views conf the run was given (its virtual databases
-    are reused under their provenance records: other views are refused); settings: local, global_, matcher, num_retrieved, resize_max of the run."""
+    those it trained in OUTPUTS); virtual_conf: the virtual views conf the run was given (its virtual databases are
+    reused, and refused if built otherwise); settings: local, global_, matcher, num_retrieved, resize_max of the
+    run."""
     outputs, dataset_dir = Path(outputs), Path(dataset_dir)
     report = provenance.report_record(json_path, "bench_ransac_noise")  # a file not ours: refused before the work
     unknown = [r for r in rows if r not in pipeline.ROWS]
@@ -194,12 +198,12 @@ if __name__ == "__main__":
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core box)")
     parser.add_argument("--json", type=Path)
     parser.add_argument("--outputs", type=Path, required=True, help="the ablation folder")
-    parser.add_argument("--virtual_conf", type=Path, help="the virtual views YAML the run was given, if any")
     parser.add_argument("--local", help=f"local features conf of the run (default {inloc.DEFAULTS['local']})")
     parser.add_argument("--global", dest="global_", help=f"its global conf (default {inloc.DEFAULTS['global']})")
     parser.add_argument("--matcher", help=f"its matcher conf (default {inloc.DEFAULTS['matcher']})")
     parser.add_argument("--num_retrieved", type=int, help="default: the preset's, else pipelines.inloc's")
     parser.add_argument("--resize_max", type=int, help="default: the preset's, else the local conf's")
+    parser.add_argument("--virtual_conf", type=Path, help="the virtual views YAML the run was given, if any")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     settings = {**SETTINGS.get(args.preset, {}),

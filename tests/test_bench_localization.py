@@ -8,13 +8,14 @@ import torch
 
 from bench import bench_localization as BL
 from bench import bench_ransac_noise as BN
-from hloc_rendernet import provenance
 from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.io import write_poses
 from hloc_rendernet.rendernet import RenderNet, save_checkpoint
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 from pipelines import rendernet as pipeline
-from test_build_virtual_db import SEED, TEACHERS, TruePoses
+
+from conftest import TruePoses
+from test_build_virtual_db import TEACHERS
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 PV_ROW = "Baseline (per-view hypotheses)"
@@ -26,15 +27,12 @@ class LevelCutouts(TruePoses):
     def database_names(self, floors=None):
         return [n for n in super().database_names(floors) if parse_cutout_name(n).pitch == 0]
 
-    def posed_database_names(self, floors=None):
-        return self.database_names(floors)
-
 
 @pytest.fixture(scope="module")
-def ablation(tmp_path_factory, tiny_dataset_of):
+def ablation(tmp_path_factory, tiny):
     """An ablation folder as pipelines.rendernet writes it: baseline files, then the VA + PR row."""
     root = tmp_path_factory.mktemp("bench-loc")
-    ds_dir = tiny_dataset_of(SEED)
+    ds_dir = tiny
     out = root / "out"
     dataset = LevelCutouts(ds_dir, cache_dir=out)
     files = pipeline.database_files(dataset, out, num_retrieved=3, resize_max=320)
@@ -44,7 +42,7 @@ def ablation(tmp_path_factory, tiny_dataset_of):
     few = {"directions": ["front"], "yaws": [0, 120, 240], "floors": {}}
     pipeline.run_row(dataset, files, out, BL.PR_ROW, {"finetune": ckpt}, gt=None,
                      refine_conf={"render_max_size": 160}, virtual_conf=few)
-    return {"out": out, "ds": ds_dir, "dataset": dataset, "ckpt": ckpt, "few": few}
+    return {"out": out, "ds": ds_dir, "dataset": dataset, "ckpt": ckpt, "virtual_conf": few}
 
 
 def test_table_has_the_three_configurations_with_positive_times(ablation, tmp_path):
@@ -62,8 +60,8 @@ def test_table_has_the_three_configurations_with_positive_times(ablation, tmp_pa
 def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ablation, tmp_path):
     kwargs = dict(seeds=(0, 1), rows=("Baseline", PV_ROW, BL.PR_ROW), json_path=tmp_path / "noise.json",
                   dataset=ablation["dataset"], checkpoints={"finetune": ablation["ckpt"]},
-                  virtual_conf=ablation["few"], num_retrieved=3, resize_max=320)
-    res = BN.main(ablation["out"], ablation["ds"], **kwargs)
+                  num_retrieved=3, resize_max=320)
+    res = BN.main(ablation["out"], ablation["ds"], virtual_conf=ablation["virtual_conf"], **kwargs)
     assert "| Baseline | 2 |" in res["table"] and f"| {BL.PR_ROW} | 2 |" in res["table"]
     assert f"| {BL.PR_ROW} |" in res["differences"] and "| Baseline |" not in res["differences"]
     noise_dir = ablation["out"] / "ransac-noise"
@@ -90,8 +88,6 @@ def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ab
     stale = json.loads(pv_logs.read_text())
     stale["conf"].pop("hypotheses")
     pv_logs.write_text(json.dumps(stale))
-    for p in (pr_logs, pv_logs):  # as a run of ours with the old rule wrote them: with their provenance sidecar
-        provenance.write_record(p, provenance.read_state(p)[0])
     BN.main(ablation["out"], ablation["ds"], **kwargs)
     assert json.loads(pr_logs.read_text())["refinement"]["accept"] == "shared_inliers"
     assert json.loads(pv_logs.read_text())["conf"]["hypotheses"] == "per_view"

@@ -9,14 +9,14 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from hloc_rendernet import build_virtual_db as B
-from hloc_rendernet import io, localize, match_features, pairs_from_retrieval
+from hloc_rendernet import io, localize, match_features, pairs_from_overlaps, pairs_from_retrieval
 from hloc_rendernet.build_virtual_db import RenderImageNet
-from hloc_rendernet.datasets import synthetic as S
 from hloc_rendernet.geometry import pixel_rays, pose_error
 from hloc_rendernet.pose_refinement import PoseRefiner
 from hloc_rendernet.rendernet import RenderNet, save_checkpoint
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 from pipelines import rendernet as pipeline
+from conftest import TINY_SETTINGS, TruePoses, copy_outputs
 from test_build_virtual_db import TEACHERS, _copy_files
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -90,7 +90,8 @@ def test_whitened_retrieval_ranks_real_and_virtual_views_together(env, va, tmp_p
     # whitened cosines are centred: no min_score cut, every other database view (real or virtual) is ranked
     assert sorted(retrieved) == sorted(set(db) - {query})
     with pytest.raises(ValueError, match="at least 2"):
-        pairs_from_retrieval.main(va["glob"], pairs, 1, query_list=[query], db_list=[va["virtual"]], whiten=True)
+        pairs_from_retrieval.main(va["glob"], tmp_path / "one.txt", 1, query_list=[query], db_list=[va["virtual"]],
+                                  whiten=True)
 
 
 def test_pose_refinement_brings_a_perturbed_pose_back(env, va):
@@ -169,12 +170,13 @@ def test_query_without_matches_in_either_stage_is_logged_as_failed(env, va, tmp_
     assert "refinement" not in logs["loc"][query] and io.read_poses(results) == {}
 
 
-def test_ablation_writes_every_row(tmp_path):
+def test_ablation_writes_every_row(tiny, tiny_baseline_of, tmp_path, monkeypatch):
     """All rows of the paper's Table II, by name, in the table and eval.json (untrained networks, few views)."""
-    ds_dir = S.main(tmp_path / "tiny", preset="tiny", seed=3)
-    out = tmp_path / "out"
-    kw = {"num_retrieved": 3, "resize_max": 320}
-    pipeline.run(ds_dir, out, rows=("Baseline",), **kw)
+    # the session's baseline folder (its features, global descriptors and fitted model; the Baseline row is
+    # localized again with num_retrieved 3), and the generator's exact cutout poses (pose recovery: test_pipeline)
+    out = copy_outputs(tiny_baseline_of()[0], tmp_path / "out")
+    monkeypatch.setattr(pipeline, "InLocDataset", TruePoses)
+    kw = {"num_retrieved": 3, "resize_max": TINY_SETTINGS["resize_max"]}
     gmodel = GlobalModel.load(next(out.glob("global-feats-*-model.npz")))
     torch.manual_seed(0)
     net = RenderNet({"descriptor_dim": 64, "global_dim": gmodel.dim})
@@ -183,7 +185,7 @@ def test_ablation_writes_every_row(tmp_path):
              "pretrain": save_checkpoint(tmp_path / "rn0.pt", net, {"model": net.conf}, TEACHERS),
              "render_image": save_checkpoint(tmp_path / "ri.pt", ri, {"model": ri.conf}, TEACHERS)}
     few = {"directions": ["front"], "yaws": [0, 120, 240], "floors": {}}
-    res = pipeline.run(ds_dir, out, rows=tuple(pipeline.ROWS), checkpoints=ckpts, virtual_conf=few, **kw)
+    res = pipeline.run(tiny, out, rows=tuple(pipeline.ROWS), checkpoints=ckpts, virtual_conf=few, **kw)
     assert list(res) == list(pipeline.ROWS)
     data = json.loads((out / "eval.json").read_text())
     assert data.pop("thresholds")["name"] == "inloc"  # InLoc's metric by default
@@ -194,5 +196,11 @@ def test_ablation_writes_every_row(tmp_path):
         assert all(len(row[k]) == 3 for k in ("DUC1", "DUC2", "all"))
     table = (out / "ablation.md").read_text()
     assert all(f"| {r} |" in table for r in pipeline.ROWS)
+    # the oracle row retrieved the 3 cutouts that see most of each query, with the stock Baseline's pooled PnP
+    overlaps = pairs_from_overlaps.read_overlaps(tiny / "query_overlaps.txt")
+    oracle = io.parse_retrieval(out / "pairs-query-oracle3.txt")
+    assert oracle and all(oracle[q] == [n for n, _ in overlaps[q][:3]] for q in oracle)
+    (logs,) = out.glob(f"*_{pipeline.row_slug('Baseline (oracle retrieval)')}.txt_logs.json")
+    assert json.loads(logs.read_text())["conf"]["hypotheses"] == "pooled"
     # the virtual views of each mode went into their own copies of the features; the baseline's are untouched
     assert not any(n.startswith("virtual/") for n in io.list_h5_names(next(out.glob("feats-*.h5"))))

@@ -8,6 +8,7 @@ import torch
 
 from bench import bench_localization as BL
 from bench import bench_ransac_noise as BN
+from hloc_rendernet import provenance
 from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.io import write_poses
 from hloc_rendernet.rendernet import RenderNet, save_checkpoint
@@ -75,7 +76,7 @@ def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ab
         per_view = json.loads((noise_dir / f"{pipeline.row_slug(PV_ROW)}-seed{seed}.txt_logs.json").read_text())
         assert per_view["conf"]["hypotheses"] == "per_view" and per_view["retrieval"] == base["retrieval"]
     stamp = (noise_dir / "baseline-seed1.txt").stat().st_mtime_ns
-    BN.main(ablation["out"], ablation["ds"], **kwargs)
+    BN.main(ablation["out"], ablation["ds"], virtual_conf=ablation["virtual_conf"], **kwargs)
     assert (noise_dir / "baseline-seed1.txt").stat().st_mtime_ns == stamp  # reused, not localized again
     assert json.loads((tmp_path / "noise.json").read_text())["seeds"] == [0, 1]
     # a PR file written with another refinement conf (an earlier acceptance rule) is localized again
@@ -88,7 +89,9 @@ def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ab
     stale = json.loads(pv_logs.read_text())
     stale["conf"].pop("hypotheses")
     pv_logs.write_text(json.dumps(stale))
-    BN.main(ablation["out"], ablation["ds"], **kwargs)
+    for p in (pr_logs, pv_logs):  # as a run of ours with the old rule wrote them: with their provenance sidecar
+        provenance.write_record(p, provenance.read_state(p)[0])
+    BN.main(ablation["out"], ablation["ds"], virtual_conf=ablation["virtual_conf"], **kwargs)
     assert json.loads(pr_logs.read_text())["refinement"]["accept"] == "shared_inliers"
     assert json.loads(pv_logs.read_text())["conf"]["hypotheses"] == "per_view"
     assert (noise_dir / "baseline-seed1.txt").stat().st_mtime_ns == stamp

@@ -148,6 +148,7 @@ def main(outputs: Path, dataset_dir: Path, seeds=(0, 1, 2, 3), rows=DEFAULT_ROWS
     reused, and refused if built otherwise); settings: local, global_, matcher, num_retrieved, resize_max of the
     run."""
     outputs, dataset_dir = Path(outputs), Path(dataset_dir)
+    report = provenance.report_record(json_path, "bench_ransac_noise")  # a file not ours: refused before the work
     unknown = [r for r in rows if r not in pipeline.ROWS]
     if unknown:
         raise ValueError(f"unknown rows {unknown} (known: {list(pipeline.ROWS)})")
@@ -180,7 +181,7 @@ def main(outputs: Path, dataset_dir: Path, seeds=(0, 1, 2, 3), rows=DEFAULT_ROWS
     table, differences = noise_table(evals), difference_table(evals)
     print(table, differences, sep="\n\n")
     if json_path is not None:
-        Path(json_path).write_text(json.dumps({"seeds": list(seeds), "evals": evals}, indent=1))
+        provenance.write_text(Path(json_path), json.dumps({"seeds": list(seeds), "evals": evals}, indent=1), report)
     return {"evals": evals, "table": table, "differences": differences}
 
 

@@ -264,18 +264,21 @@ def _model_kind(global_model: Path) -> str:
 
 
 def train_checkpoints(dataset_dir: Path, outputs: Path, global_model: Path, overrides: dict | None = None,
-                      render_image_overrides: dict | None = None, which=("pretrain", "finetune", "render_image")) -> dict:
+                      render_image_overrides: dict | None = None, which=("pretrain", "finetune", "render_image"),
+                      overwrite: bool = False) -> dict:
     """Train (or reuse: resumed from the last checkpoint) the networks of the ablation rows; returns
-    {"pretrain", "finetune", "render_image"} -> checkpoint path (the lowest validation loss of each stage)."""
+    {"pretrain", "finetune", "render_image"} -> checkpoint path (the lowest validation loss of each stage).
+    A run folder of another conf is refused unless overwrite (:func:`train.main`); one of the same conf is resumed
+    (bit-identical to training it again), also under overwrite."""
     out = {}
     if {"pretrain", "finetune"} & set(which):
         conf = train_conf(dataset_dir, global_model, overrides)
-        _train(conf, outputs / TRAINED["finetune"][0])
+        _train(conf, outputs / TRAINED["finetune"][0], overwrite)
         out.update({k: trained_checkpoint(outputs, k) for k in ("pretrain", "finetune")})
     if "render_image" in which:
         conf = train_conf(dataset_dir, global_model, _deep_merge(overrides, render_image_overrides),
                           base=RENDER_IMAGE_CONF)
-        _train(conf, outputs / TRAINED["render_image"][0])
+        _train(conf, outputs / TRAINED["render_image"][0], overwrite)
         out["render_image"] = trained_checkpoint(outputs, "render_image")
     return out
 
@@ -288,9 +291,9 @@ def _deep_merge(a: dict | None, b: dict | None) -> dict:
     return out
 
 
-def _train(conf: dict, run_dir: Path):
+def _train(conf: dict, run_dir: Path, overwrite: bool = False):
     """Train, or resume an earlier run in run_dir (a finished one is then only reloaded)."""
-    train.main(conf, run_dir, resume=(run_dir / "pretrain" / train.CHECKPOINT).exists())
+    train.main(conf, run_dir, resume=(run_dir / "pretrain" / train.CHECKPOINT).exists(), overwrite=overwrite)
 
 
 def _best(stage_dir: Path) -> Path:
@@ -314,6 +317,16 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
         raise ValueError(f"unknown ablation rows {unknown} (known: {list(ROWS)})")
     gt = inloc.find_gt(dataset_dir, gt)
     backend = inloc_kwargs.pop("backend", None)  # the baseline's steps; VA / PR use ours on the same files
+    # the reports this run rewrites at its end: a user's ablation.md / fig4.png is refused before any work
+    outputs.mkdir(parents=True, exist_ok=True)
+    table_rec = provenance.guard(outputs / "ablation.md", "ablation_table", {"gt": provenance.file_identity(gt)},
+                                 conf={"thresholds": thresholds}, overwrite=overwrite,
+                                 what="ablation table") if gt is not None else None
+    with_fig = bool({"VA (RenderNet)", "VA + PR (full RenderNet)"} & set(rows))
+    if with_fig:  # a user's fig4.png is never replaced
+        from hloc_rendernet import figures
+        provenance.prepare(outputs / "fig4.png", figures.record(row_dir(outputs, "VA (RenderNet)"), gt, thresholds),
+                           overwrite, "figure")
     results = {}
     if "Baseline" in rows:
         results["Baseline"] = inloc.run(dataset_dir, outputs, gt, row="Baseline", backend=backend,
@@ -326,28 +339,19 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
     missing = tuple(sorted(need - set(checkpoints)))
     if missing:
         checkpoints.update(train_checkpoints(dataset_dir, outputs, files["global_model"], train_overrides,
-                                             which=missing))
+                                             which=missing, overwrite=overwrite))
     for row in rows:
         if ROWS[row] is not None:
             results[row] = run_row(dataset, files, outputs, row, checkpoints, gt, refine_conf, build_conf,
                                    virtual_conf, thresholds, strict, overwrite)
     if gt is not None:
         table = evaluate.markdown_table({r: v for r, v in results.items() if v is not None}, thresholds)
-        record = provenance.guard(outputs / "ablation.md", "ablation_table", {"gt": provenance.file_identity(gt)},
-                                  conf={"thresholds": thresholds}, overwrite=overwrite, what="ablation table")
-        provenance.write_text(outputs / "ablation.md", table + "\n", record)
+        provenance.write_text(outputs / "ablation.md", table + "\n", table_rec)
         print(table)
-    if {"VA (RenderNet)", "VA + PR (full RenderNet)"} & set(rows):  # Fig. 4 of the paper, from the VA row's folder
-        from hloc_rendernet import figures
+    if with_fig:  # Fig. 4 of the paper, from the VA row's folder (figures.main checks and records fig4.png)
         try:
-            fig = outputs / "fig4.png"
-            record = provenance.guard(fig, "figures", {"vdb": str(row_dir(outputs, "VA (RenderNet)")),
-                                                       "gt": provenance.file_identity(gt)},
-                                      conf={"thresholds": thresholds}, overwrite=overwrite,
-                                      what="figure")  # a user's fig4.png is never replaced
-            figures.main(dataset_dir, row_dir(outputs, "VA (RenderNet)"), fig, dataset=dataset,
-                         gt=gt, conf={"thresholds": thresholds})
-            provenance.write_record(fig, record)
+            figures.main(dataset_dir, row_dir(outputs, "VA (RenderNet)"), outputs / "fig4.png", dataset=dataset,
+                         gt=gt, conf={"thresholds": thresholds}, overwrite=overwrite)
         except provenance.ProvenanceError:
             raise
         except Exception as e:  # a by-product: never lose the table for it

@@ -41,6 +41,13 @@ def test_record_refuse_reuse_overwrite(tmp_path):
     msg = _one_line(e)
     assert str(path) in msg and "conf.k was 1, now 2" in msg and "--overwrite" in msg
     assert provenance.prepare(path, b, overwrite=True) == "new" and not path.exists()
+    # overwrite recomputes a file of ours with an equal record too (once per process: what this process made under
+    # the record is reused), except where the caller keeps it (recompute=False: eval.json's rows of other runs)
+    provenance.write_text(path, "hello\n", b)
+    assert provenance.prepare(path, b, overwrite=True) == "reuse"
+    provenance._made.clear()  # as in another process
+    assert provenance.prepare(path, b, overwrite=True, recompute=False) == "reuse" and path.exists()
+    assert provenance.prepare(path, b, overwrite=True) == "new" and not path.exists()
     # another step's file, a file without a record and an edited file: refused even with overwrite
     provenance.write_text(path, "hello\n", a)
     with pytest.raises(ProvenanceError, match="written by hloc_rendernet's step, not by other"):
@@ -138,3 +145,70 @@ def test_atomic_h5_keeps_record_and_checkpoints(tmp_path):
             raise RuntimeError("boom")
     with h5py.File(path, "r") as fd:
         assert sorted(fd) == ["g0", "g1", "g2", "g3"]  # a Python exception commits the complete groups
+
+
+def test_pose_cache_carries_a_record_and_refuses_a_users_file(small, tmp_path):
+    """Obs. 6: inloc-cutout-poses.json: ours carries a record; a user's file of that name (or an unreadable one) is
+    refused and left as it is; ours of another pose-recovery version is recomputed."""
+    from hloc_rendernet.datasets import inloc as inloc_mod
+    path = tmp_path / inloc_mod.POSE_CACHE_FILE
+    cache = inloc_mod._PoseCache(path, small["root"])
+    cache.put("database/cutouts/x.jpg", {"version": inloc_mod.POSE_METHOD_VERSION, "camera": {}})
+    cache.flush()
+    data = json.loads(path.read_text())
+    assert data["provenance"]["step"] == inloc_mod.POSE_CACHE_STEP
+    assert set(inloc_mod._PoseCache(path, small["root"]).entries) == {"database/cutouts/x.jpg"}
+    for mine in ('{"version": 1, "datasets": {}}', "not json", '{"provenance": {"step": "evaluate"}}'):
+        path.write_text(mine)
+        with pytest.raises(ProvenanceError) as e:
+            inloc_mod.InLocDataset(small["root"], cache_dir=tmp_path)
+        assert str(path) in _one_line(e) and "never overwritten" in str(e.value)
+        assert path.read_text() == mine
+    path.write_text(json.dumps({**data, "version": -1}))
+    assert inloc_mod._PoseCache(path, small["root"]).entries == {}
+
+
+def test_train_run_folder_of_another_conf_refused_unless_overwrite(tiny_dataset_of, tmp_path, one_torch_thread):
+    """A training run resumed (or started over) with another conf is refused in one line naming the folder and the
+    key; overwrite starts it over; a folder with checkpoints and no record of ours is never touched."""
+    from hloc_rendernet import train as T
+    from test_train import _conf
+    ds = tiny_dataset_of(0)
+    run = tmp_path / "run"
+    T.main(_conf(ds, max_steps=1), run)
+    other = _conf(ds, lr=1e-3)
+    for resume in (True, False):
+        with pytest.raises(ProvenanceError) as e:
+            T.main(other, run, resume=resume)
+        assert str(run) in _one_line(e) and "conf.train.lr was 0.0001, now 0.001" in str(e.value)
+        assert "--overwrite" in str(e.value)
+    last = T.main(other, run, resume=True, overwrite=True)  # started over: 2 steps of the new conf, none resumed
+    assert torch_step(last) == 2 and provenance.read_record(run / T.RUN_CONF)["conf"]["train"]["lr"] == 1e-3
+    user = tmp_path / "user"
+    (user / "pretrain").mkdir(parents=True)
+    (user / "pretrain" / T.CHECKPOINT).write_bytes(b"mine")
+    with pytest.raises(ProvenanceError, match="no train_conf.yaml with an hloc_rendernet provenance record"):
+        T.main(other, user, overwrite=True)
+    assert (user / "pretrain" / T.CHECKPOINT).read_bytes() == b"mine" and not (user / T.RUN_CONF).exists()
+
+
+def torch_step(path) -> int:
+    import torch
+    return int(torch.load(path, weights_only=True)["step"])
+
+
+def test_bench_reports_refuse_a_file_not_theirs(tmp_path):
+    """A bench's --json: refused before any work when the file is a user's or another tool's report; its own
+    report is rewritten."""
+    from bench import bench_train
+    user = tmp_path / "mine.json"
+    user.write_text('{"mine": 1}')
+    with pytest.raises(ProvenanceError) as e:
+        bench_train.main(steps=0, json_path=user)  # refused at once: no conf is read, no step timed
+    assert str(user) in _one_line(e) and user.read_text() == '{"mine": 1}'
+    ours = tmp_path / "bench.json"
+    rec = provenance.report_record(ours, "bench_train")
+    provenance.write_text(ours, "{}", rec)
+    assert provenance.report_record(ours, "bench_train") == rec  # rewritten on the next run
+    with pytest.raises(ProvenanceError, match="written by hloc_rendernet's bench_train, not by bench_localization"):
+        provenance.report_record(ours, "bench_localization")

@@ -261,30 +261,23 @@ PRESETS = {
                   "scannet_rooms": 5,
                   "scannet_color_size": (640, 480),
                   "scannet_depth_size": (320, 240)},
-    # InLoc's proportions (see "The inloc preset" in the module docstring for the facts behind each value).
-    "inloc": {**_COMMON,
-              "rooms_per_floor": 20,
-              "scans_per_floor": 36,
-              "scan_spacing": 3.0,
-              "cutout_size": (512, 384),
-              "texture_repeat_prob": 0.6,
-              "queries_per_floor": 60,
-              "query_render_size": (1008, 756),
-              "query_min_scan_dist": 2.0,
-              "query_max_scan_dist": 4.0,
-              "registration_error": (0.03, 0.3),
-              "depth_noise": (0.005, 0.002),
-              "scan_max_range": 15.0,
-              "missing_dark": (35.0, 0.8),
-              "missing_random": 0.005,
-              "scan_exposure": (0.7, 1.4),
-              "scan_white_balance": 0.04,
-              "scannet_scenes": 4,
-              "scannet_frames": 60,
-              "scannet_rooms": 5,
-              "scannet_color_size": (640, 480),
-              "scannet_depth_size": (320, 240)},
 }
+# InLoc's proportions, over the benchmark preset (see "The inloc preset" in the module docstring for the facts
+# behind each value).
+PRESETS["inloc"] = {**PRESETS["benchmark"],
+                    "rooms_per_floor": 20,
+                    "scans_per_floor": 36,
+                    "scan_spacing": 3.0,
+                    "texture_repeat_prob": 0.6,
+                    "queries_per_floor": 60,
+                    "query_max_scan_dist": 4.0,
+                    "registration_error": (0.03, 0.3),
+                    "depth_noise": (0.005, 0.002),
+                    "scan_max_range": 15.0,
+                    "missing_dark": (35.0, 0.8),
+                    "missing_random": 0.005,
+                    "scan_exposure": (0.7, 1.4),
+                    "scan_white_balance": 0.04}
 
 # Floor styles: DUC1 has large rooms, DUC2 narrow corridors and small rooms.
 FLOOR_STYLES = {

@@ -107,9 +107,9 @@ def main(features: Path, world_xyz: Callable[[str], np.ndarray], names: Iterable
     # features file grows, and build_virtual_db adds to copies of it, without changing the real views' keypoints).
     rec = provenance.make_record("db_points", {"rule": "db_points.view_points"}, {"dataset": root})
     if output.exists() and not provenance.same(provenance.check_owned(output, "db_points", "database points file"),
-                                               rec):
+                                               rec):  # ours (a file not ours is refused above), of another dataset
         logger.warning("Database points file %s was built for another dataset than %s: rebuilding it.", output, root)
-    provenance.prepare(output, rec, overwrite=True, what="database points file")  # ours and stale: rebuilt
+        provenance.prepare(output, rec, overwrite=True, what="database points file")
     todo = []
     with open_h5(features, what="features file") as ff:
         stored = {}

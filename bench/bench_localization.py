@@ -222,13 +222,14 @@ class Config:
     (localize.confs["inloc"] over which its row's logged conf), refiner."""
 
     def __init__(self, name: str, files: dict, db_names: list[str], dataset, matcher_conf: dict, device,
-                 loc_conf: dict, geometry: Path | None = None, refiner=None, whiten: bool = False):
+                 loc_conf: dict, geometry: Path | None = None, refiner=None, whiten: bool = False,
+                 points3d: Path | None = None):
         self.name, self.refiner, self.loc_conf = name, refiner, loc_conf
         self.retrieval = Retrieval(files["global_features"], db_names, whiten)
         self.matcher = Matcher(matcher_conf, files["features"], device)
         self.features = open_h5(files["features"], what="features file")
         self.matches = h5py.File(f"bench-{uuid.uuid4().hex}.h5", "w", driver="core", backing_store=False)
-        self.db3d = localize.Database3D(dataset.world_xyz, geometry)
+        self.db3d = localize.Database3D(dataset.world_xyz, geometry, points3d)
         self.pairs = parse_retrieval(files["pairs"]) if Path(files["pairs"]).exists() else {}
 
     def close(self):
@@ -442,11 +443,15 @@ def main(outputs: Path, dataset_dir: Path | None = None, num_queries: int = 10, 
     matcher_conf = match_features.confs[files["matcher"]]
 
     refiner = pr.PoseRefiner(dataset, files["va"]["features"], checkpoint, refine_conf)
-    configs = [Config("Baseline", files["baseline"], db_names, dataset, matcher_conf, device, base_conf),
+    # the real views' world points, once per database (offline, as localize.main does): the pipeline's file
+    points3d = localize.db_points.main(files["baseline"]["features"], dataset.world_xyz, db_names,
+                                       dataset_root=dataset.root)
+    configs = [Config("Baseline", files["baseline"], db_names, dataset, matcher_conf, device, base_conf,
+                      points3d=points3d),
                Config("VA", files["va"], db_names + virtual_names, dataset, matcher_conf, device, va_conf,
-                      geometry=files["va"]["geometry"], whiten=True),
+                      geometry=files["va"]["geometry"], whiten=True, points3d=points3d),
                Config("VA + PR", files["va"], db_names + virtual_names, dataset, matcher_conf, device, va_conf,
-                      geometry=files["va"]["geometry"], refiner=refiner, whiten=True)]
+                      geometry=files["va"]["geometry"], refiner=refiner, whiten=True, points3d=points3d)]
     logs = {"Baseline": base_logs, "VA": va_logs, "VA + PR": pr_logs}
     bench = Bench(dataset, QueryFeatures(local_conf, dataset_dir, device), configs, files["num_retrieved"], cuda)
 

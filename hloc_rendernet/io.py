@@ -12,6 +12,7 @@ import shutil
 import time
 import uuid
 from pathlib import Path
+from typing import Iterator
 
 import h5py
 import numpy as np
@@ -166,17 +167,22 @@ def read_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.nda
     return m, scores[idx]
 
 
-def parse_pairs(path: Path) -> list[tuple[str, str]]:
-    """Pairs from a text file, one ``name0 name1`` per line."""
-    path = require_file(path, "pairs file")
-    pairs = []
+def text_lines(path: Path, what: str) -> Iterator[tuple[int, str, list[str]]]:
+    """(1-based line number, stripped line, its whitespace-separated fields) of each line of a text file, blank
+    lines and ``#`` comments skipped; FileNotFoundError naming ``what`` where the file is missing."""
+    path = require_file(path, what)
     for i, line in enumerate(path.read_text().splitlines()):
         line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
+        if line and not line.startswith("#"):
+            yield i + 1, line, line.split()
+
+
+def parse_pairs(path: Path) -> list[tuple[str, str]]:
+    """Pairs from a text file, one ``name0 name1`` per line."""
+    pairs = []
+    for n, line, parts in text_lines(path, "pairs file"):
         if len(parts) != 2:
-            raise FormatError(f"{path}:{i + 1}: expected 'name0 name1', got {line!r}")
+            raise FormatError(f"{path}:{n}: expected 'name0 name1', got {line!r}")
         pairs.append((parts[0], parts[1]))
     return pairs
 
@@ -207,27 +213,22 @@ def write_poses(path: Path, poses: dict[str, np.ndarray]):
 
 def read_poses(path: Path) -> dict[str, np.ndarray]:
     """Results or ground-truth file -> {name: cam_from_world 4 x 4}; a name given twice is a FormatError."""
-    path = require_file(path, "poses file")
     poses, lines = {}, {}
-    for i, line in enumerate(path.read_text().splitlines()):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
+    for n, line, parts in text_lines(path, "poses file"):
         if len(parts) != 8:
-            raise FormatError(f"{path}:{i + 1}: expected 'name qw qx qy qz tx ty tz', got {len(parts)} fields")
+            raise FormatError(f"{path}:{n}: expected 'name qw qx qy qz tx ty tz', got {len(parts)} fields")
         if parts[0] in lines:  # two poses of one query contradict each other: never let the last one win
-            raise FormatError(f"{path}:{i + 1}: {parts[0]} already has a pose on line {lines[parts[0]]}; "
+            raise FormatError(f"{path}:{n}: {parts[0]} already has a pose on line {lines[parts[0]]}; "
                               "a poses file holds one line per image")
         try:
             vals = np.array(parts[1:], dtype=np.float64)
         except ValueError as e:
-            raise FormatError(f"{path}:{i + 1}: non-numeric pose: {line!r}") from e
+            raise FormatError(f"{path}:{n}: non-numeric pose: {line!r}") from e
         q = vals[:4]
         if not np.isfinite(vals).all() or np.linalg.norm(q) < 1e-8:
-            raise FormatError(f"{path}:{i + 1}: invalid quaternion or translation: {line!r}")
+            raise FormatError(f"{path}:{n}: invalid quaternion or translation: {line!r}")
         poses[parts[0]] = pose_matrix(qvec_to_rotmat(q / np.linalg.norm(q)), vals[4:])
-        lines[parts[0]] = i + 1
+        lines[parts[0]] = n
     return poses
 
 
@@ -236,19 +237,14 @@ def read_intrinsics(path: Path) -> dict[str, dict]:
 
     The model must be one of COLMAP's, with its number of parameters (:func:`check_camera_line`).
     """
-    path = require_file(path, "intrinsics file")
     cameras, lines = {}, {}
-    for i, line in enumerate(path.read_text().splitlines()):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
+    for n, line, parts in text_lines(path, "intrinsics file"):
         if len(parts) < 5:
-            raise FormatError(f"{path}:{i + 1}: expected 'name MODEL width height params...', got {line!r}")
+            raise FormatError(f"{path}:{n}: expected 'name MODEL width height params...', got {line!r}")
         if parts[0] in lines:
-            raise FormatError(f"{path}:{i + 1}: {parts[0]} already has a camera on line {lines[parts[0]]}")
-        cameras[parts[0]] = check_camera_line(parts[1:], f"{path}:{i + 1}")
-        lines[parts[0]] = i + 1
+            raise FormatError(f"{path}:{n}: {parts[0]} already has a camera on line {lines[parts[0]]}")
+        cameras[parts[0]] = check_camera_line(parts[1:], f"{path}:{n}")
+        lines[parts[0]] = n
     return cameras
 
 

@@ -15,26 +15,21 @@ import argparse
 from pathlib import Path
 
 from . import logger, provenance
-from .io import FormatError, require_file, write_pairs
+from .io import FormatError, text_lines, write_pairs
 
 
 def read_overlaps(path: Path) -> dict[str, list[tuple[str, float]]]:
     """query_overlaps.txt -> {query: [(db name, overlap), ...] best first (ties by name)}."""
-    path = require_file(path, "overlaps file")
     overlaps: dict[str, list[tuple[str, float]]] = {}
-    for i, line in enumerate(path.read_text().splitlines()):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
+    for n, line, parts in text_lines(path, "overlaps file"):
         if len(parts) != 3:
-            raise FormatError(f"{path}:{i + 1}: expected 'query db overlap', got {line!r}")
+            raise FormatError(f"{path}:{n}: expected 'query db overlap', got {line!r}")
         try:
             value = float(parts[2])
         except ValueError as e:
-            raise FormatError(f"{path}:{i + 1}: overlap is not a number: {line!r}") from e
+            raise FormatError(f"{path}:{n}: overlap is not a number: {line!r}") from e
         if not 0.0 <= value <= 1.0:
-            raise FormatError(f"{path}:{i + 1}: overlap {value} is not a share in [0, 1]")
+            raise FormatError(f"{path}:{n}: overlap {value} is not a share in [0, 1]")
         overlaps.setdefault(parts[0], []).append((parts[1], value))
     for views in overlaps.values():
         views.sort(key=lambda v: (-v[1], v[0]))

@@ -40,7 +40,8 @@ def test_scan_knobs_off_keep_the_earlier_markers(tiny):
 
 def test_inloc_preset_has_inloc_proportions():
     knobs = synthetic.resolve_preset("inloc")[1]
-    cutouts = 2 * knobs["scans_per_floor"] * len(synthetic.CUTOUT_YAWS) * len(synthetic.CUTOUT_PITCHES)
+    scans = sum(synthetic.per_floor(knobs["scans_per_floor"], f) for f in synthetic.FLOORS)
+    cutouts = scans * len(synthetic.CUTOUT_YAWS) * len(synthetic.CUTOUT_PITCHES)
     assert cutouts >= 2500 and knobs["queries_per_floor"] >= 50
     assert 40 / cutouts < 0.02  # top-40 retrieval takes under 2% of the database (InLoc: 0.85%)
 

@@ -56,7 +56,8 @@ Python API
 Difficulty knobs (keys of each ``PRESETS`` entry; pass a dict to ``main`` to override them)
 ----------------------------------------------------------------------------------------
 Building
-    rooms_per_floor         rooms along the corridor of each floor (+ the corridor itself).
+    rooms_per_floor         rooms along the corridor of each floor (+ the corridor itself); this knob and
+                            scans_per_floor take one number for both floors or a dict by floor.
     furniture_density       furniture items per m^2 of room floor.
     poster_density          posters per metre of wall (distinctive, but possibly repeated).
     window_prob             probability that an outer wall segment gets a window (NaN in XYZcut).
@@ -265,8 +266,8 @@ PRESETS = {
 # InLoc's proportions, over the benchmark preset (see "The inloc preset" in the module docstring for the facts
 # behind each value).
 PRESETS["inloc"] = {**PRESETS["benchmark"],
-                    "rooms_per_floor": 20,
-                    "scans_per_floor": 36,
+                    "rooms_per_floor": {"DUC1": 20, "DUC2": 50},
+                    "scans_per_floor": {"DUC1": 42, "DUC2": 30},
                     "scan_spacing": 3.0,
                     "texture_repeat_prob": 0.6,
                     "queries_per_floor": 60,
@@ -1418,7 +1419,7 @@ def _free_candidates(scene: Scene, rng, step: float, clearance: float, z: float,
 
 def _place_scans(scene: Scene, knobs: dict):
     rng = _rng(scene.seed, scene.name, "scans")
-    n = knobs["scans_per_floor"]
+    n = per_floor(knobs["scans_per_floor"], scene.name)
     cand = _free_candidates(scene, rng, 0.4, 0.5, 1.6)
     if len(cand) < n:
         raise RuntimeError(f"{scene.name}: not enough free space for {n} scans")
@@ -1442,6 +1443,15 @@ def _place_scans(scene: Scene, knobs: dict):
     scene.scans = scans
 
 
+def per_floor(value, floor: str):
+    """A knob's value on ``floor``: the knob itself, or its entry when it is a dict by floor."""
+    if isinstance(value, dict):
+        if floor not in value:
+            raise ValueError(f"The knob {value!r} has no entry for floor {floor!r}.")
+        return value[floor]
+    return value
+
+
 def _knobs(preset) -> dict:
     """Knobs from a preset name, an override dict, or a complete knobs dict."""
     if isinstance(preset, dict) and set(PRESETS["tiny"]) <= set(preset):
@@ -1457,7 +1467,7 @@ def build_floor(preset, seed: int, floor: str) -> Scene:
     if floor not in FLOOR_STYLES:
         raise ValueError(f"Unknown floor {floor!r}, expected one of {FLOORS}")
     knobs = _knobs(preset)
-    scene = _build_scene(knobs, seed, floor, FLOOR_STYLES[floor], knobs["rooms_per_floor"])
+    scene = _build_scene(knobs, seed, floor, FLOOR_STYLES[floor], per_floor(knobs["rooms_per_floor"], floor))
     _place_scans(scene, knobs)
     return scene
 
@@ -1546,20 +1556,28 @@ def _coarse_query_camera(knobs) -> dict:
     return scale_camera(query_camera(), cw / QUERY_SIZE[0], ch / QUERY_SIZE[1])
 
 
-def _visible_fraction(scene: Scene, points: np.ndarray, n_total: int, tol: float) -> float:
-    """Best fraction (over scans) of n_total pixels whose points a scan sees (in its cutouts' range)."""
+def _visible_fraction(scene: Scene, points: np.ndarray, n_total: int, tol: float, enough: float = np.inf) -> float:
+    """Best fraction (over scans) of n_total pixels whose points a scan sees (in its cutouts' range).
+
+    Scans are tried nearest first and the search stops at the first one that reaches ``enough``: the caller
+    only compares the result with it, and on a floor of 40 scans this skips most of the ray casts.
+    """
     best = 0.0
     if len(points) == 0:
         return 0.0
     max_el = np.radians(max(CUTOUT_PITCHES) + 0.5 * np.degrees(2 * np.arctan(0.75 * np.tan(np.radians(CUTOUT_HFOV / 2)))))
-    for _, T in scene.scans:
-        c = T[:3, 3]
+    centre = points.mean(0)
+    order = np.argsort([np.linalg.norm(T[:3, 3] - centre) for _, T in scene.scans], kind="stable")
+    for i in order:
+        c = scene.scans[i][1][:3, 3]
         d = points - c
         dist = np.linalg.norm(d, axis=1)
         el = np.arcsin(np.clip(d[:, 2] / np.maximum(dist, 1e-9), -1, 1))
         hit = scene.raycast(c, d)["depth"]
         ok = (np.abs(hit - dist) <= tol * dist) & (np.abs(el) < max_el)
         best = max(best, ok.sum() / n_total)
+        if best >= enough:
+            break
     return best
 
 
@@ -1598,7 +1616,7 @@ def _sample_query_poses(scene: Scene) -> list[np.ndarray]:
             continue
         pts = out["xyz"].reshape(-1, 3)
         pts = pts[np.isfinite(pts).all(1)]
-        if _visible_fraction(scene, pts, depth.size, knobs["overlap_depth_tol"]) < req["vis"]:
+        if _visible_fraction(scene, pts, depth.size, knobs["overlap_depth_tol"], req["vis"]) < req["vis"]:
             continue
         poses.append(T)
     return poses

@@ -20,6 +20,8 @@ import numpy as np
 from .geometry import pose_matrix, qvec_to_rotmat, rotmat_to_qvec
 
 PARTIAL_GROUP = "__partial__"
+# The name prefix of every virtual view in features, global-features, pairs and results files (hloc keys by name).
+VIRTUAL_PREFIX = "virtual/"
 
 
 class FormatError(ValueError):

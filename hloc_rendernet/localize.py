@@ -39,10 +39,8 @@ from tqdm import tqdm
 from . import db_points, logger, provenance
 from .db_points import interpolate_xyz
 from .geometry import reprojection_inliers, rotmat_to_qvec
-from .io import FormatError, find_pair, open_h5, parse_retrieval, require_file, write_poses
+from .io import VIRTUAL_PREFIX, FormatError, find_pair, open_h5, parse_retrieval, require_file, write_poses
 from .pose_refinement import floor_of
-
-VIRTUAL_PREFIX = "virtual/"
 
 confs = {
     "inloc": {

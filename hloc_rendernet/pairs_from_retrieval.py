@@ -9,6 +9,10 @@ database: ``db_list`` = real + ``virtual/...`` names, both in the same global-fe
 ``whiten=True``: a PCA whitening is learned on all database descriptors (real and virtual) and applied to
 queries and database before the cosine similarity (the global teachers' :func:`fit_pca_whitening`), so that neither kind
 dominates the ranking by a shift of its mean or a few strong directions.
+
+``augment`` (:func:`augment`): the *augmented* retrieval of view augmentation, the other reading of the paper:
+each query keeps its real-only top k (the Baseline's pairs) and gains the virtual views of the joint ranking, so
+that a virtual view can add correspondences but never push a real view out.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import torch
 
 from . import logger, provenance
 from .extract_features import parse_image_list
-from .io import list_h5_names, open_h5
+from .io import VIRTUAL_PREFIX, list_h5_names, open_h5, parse_pairs
 from .teachers.global_descriptors import fit_pca_whitening
 
 
@@ -135,6 +139,37 @@ def main(descriptors: Path, output: Path, num_matched: int, query_prefix=None, q
     self_pair = torch.from_numpy(np.array(query_names)[:, None] == np.array(db_names)[None])
     pairs = [(query_names[i], db_names[j]) for i, j in top_pairs(sim, self_pair, num_matched, min_score)]
     logger.info(f"Found {len(pairs)} pairs.")
+    provenance.write_text(output, pairs_text(pairs), rec)
+    return Path(output)
+
+
+def augmented_pairs(real: list[tuple[str, str]], joint: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    """Each query's real pairs (in their order), then the virtual views of its joint pairs (in theirs); queries in
+    the order they first appear in ``real``, then those of ``joint`` only."""
+    by_query: dict[str, list[str]] = {}
+    for q, r in real:
+        by_query.setdefault(q, []).append(r)
+    for q, r in joint:
+        if r.startswith(VIRTUAL_PREFIX):
+            views = by_query.setdefault(q, [])
+            if r not in views:
+                views.append(r)
+    return [(q, r) for q, views in by_query.items() for r in views]
+
+
+def augment(real_pairs: Path, joint_pairs: Path, output: Path, overwrite: bool = False) -> Path:
+    """Write the augmented retrieval (:func:`augmented_pairs`) of two pairs files of ours to output."""
+    rec = provenance.make_record("pairs_from_retrieval.augment", {"rule": "real top-k + virtual views of joint"},
+                                 {"real_pairs": provenance.file_identity(real_pairs),
+                                  "joint_pairs": provenance.file_identity(joint_pairs)})
+    if provenance.prepare(output, rec, overwrite, "pairs file") == "reuse":
+        logger.info("Reusing %s: augmented from the same pairs.", output)
+        return Path(output)
+    real, joint = parse_pairs(real_pairs), parse_pairs(joint_pairs)
+    if any(r.startswith(VIRTUAL_PREFIX) for _, r in real):
+        raise ValueError(f"{real_pairs}: the real-only pairs hold virtual views; pass the Baseline's pairs file")
+    pairs = augmented_pairs(real, joint)
+    logger.info("Augmented %d real pairs with %d virtual ones.", len(real), len(pairs) - len(real))
     provenance.write_text(output, pairs_text(pairs), rec)
     return Path(output)
 

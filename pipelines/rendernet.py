@@ -60,12 +60,19 @@ ROWS = {
     "VA (RenderNet, learned RenderNet_G)": {"mode": "rendernet", "checkpoint": "finetune", "pr": False,
                                             "build": {"rendernet_global": "rendernet_g"}, "tag": "-g"},
     "Baseline (per-view hypotheses)": {"mode": None, "checkpoint": None, "pr": False},
+    # the other retrieval of VA (pairs_from_retrieval.augment): the Baseline's real top-k kept, the virtual views of
+    # the joint ranking added (issue 13's va_retrieval: augment; the rows above are its "joint", the paper's)
+    "VA (RenderNet, augmented retrieval)": {"mode": "rendernet", "checkpoint": "finetune", "pr": False,
+                                            "build": TEACHER_GLOBAL, "retrieval": "augment"},
+    "VA + PR (full RenderNet, augmented retrieval)": {"mode": "rendernet", "checkpoint": "finetune", "pr": True,
+                                                      "build": TEACHER_GLOBAL, "retrieval": "augment"},
     # the stock Baseline's matching and pooled PnP on perfect retrieval: the num_retrieved cutouts that see most of
     # each query (query_overlaps.txt of a generated dataset; pairs_from_overlaps). Its gap to the Baseline is what
     # retrieval costs the Baseline (issue 13: the preset is tuned with the Baseline and this row only).
     "Baseline (oracle retrieval)": {"mode": None, "checkpoint": None, "pr": False, "pairs": "oracle",
                                     "pnp": "stock"},
 }
+VA_RETRIEVALS = ("joint", "augment")
 PAPER_ROWS = ("Baseline", "VA (RenderImageNet)", "VA (RenderNet)", "VA + PR (full RenderNet)",
               "VA (RenderNet w/o local)", "VA (RenderNet w/o finetune)")  # the paper's Table II
 DEMO_ROWS = ("Baseline", "Baseline (per-view hypotheses)", "VA (RenderNet)", "VA + PR (full RenderNet)")
@@ -162,15 +169,27 @@ def virtual_database(dataset: InLocDataset, files: dict, row_dir: Path, checkpoi
             "virtual_names": list_h5_names(geometry)}
 
 
-def localize_va(dataset: InLocDataset, files: dict, vdb: dict, row_dir: Path, results: Path,
-                refiner: PoseRefiner | None = None, fallback: bool = False, loc_conf: dict | None = None,
-                overwrite: bool = False) -> Path:
-    """Retrieval over real + virtual views (whitened together), matching of the new pairs, VA (+ PR) PnP.
-
-    loc_conf: over :data:`localize.confs` ``inloc`` (e.g. ``ransac_seed``)."""
+def va_pairs(files: dict, vdb: dict, row_dir: Path, retrieval: str = "joint", overwrite: bool = False) -> Path:
+    """The retrieval pairs of a VA row: ``joint``, the top k of real + virtual views ranked together (whitened
+    together); ``augment``, the Baseline's real top k plus the virtual views of the joint top k."""
+    if retrieval not in VA_RETRIEVALS:
+        raise ValueError(f"va retrieval must be one of {VA_RETRIEVALS}, not {retrieval!r}")
     pairs = row_dir / f"pairs-query-va-{files['global']}{files['num_retrieved']}.txt"
     pairs_from_retrieval.main(vdb["global_features"], pairs, files["num_retrieved"], query_list=files["query_names"],
                               db_list=files["db_names"] + vdb["virtual_names"], whiten=True, overwrite=overwrite)
+    if retrieval == "joint":
+        return pairs
+    return pairs_from_retrieval.augment(files["pairs"], pairs, pairs.with_name(pairs.name.replace("-va-", "-va-augment-")),
+                                        overwrite=overwrite)
+
+
+def localize_va(dataset: InLocDataset, files: dict, vdb: dict, row_dir: Path, results: Path,
+                refiner: PoseRefiner | None = None, fallback: bool = False, loc_conf: dict | None = None,
+                retrieval: str = "joint", overwrite: bool = False) -> Path:
+    """Retrieval over real + virtual views (:func:`va_pairs`), matching of the new pairs, VA (+ PR) PnP.
+
+    loc_conf: over :data:`localize.confs` ``inloc`` (e.g. ``ransac_seed``)."""
+    pairs = va_pairs(files, vdb, row_dir, retrieval, overwrite)
     match_features.main(match_features.confs[files["matcher"]], pairs, vdb["features"], matches=vdb["matches"],
                         overwrite=overwrite)
     return localize.main(dataset.root, pairs, vdb["features"], vdb["matches"], results, dataset=dataset,
@@ -197,7 +216,7 @@ def localize_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, ch
                            virtual_conf, overwrite)
     refiner = PoseRefiner(dataset, vdb["features"], ckpt, refinement_conf(files, refine_conf)) if spec["pr"] else None
     return localize_va(dataset, files, vdb, vdir, results, refiner, fallback=fallback, loc_conf=loc_conf,
-                       overwrite=overwrite)
+                       retrieval=spec.get("retrieval", "joint"), overwrite=overwrite)
 
 
 def localization_conf(row: str) -> dict:
@@ -350,8 +369,10 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
         print(table)
     if with_fig:  # Fig. 4 of the paper, from the VA row's folder (figures.main checks and records fig4.png)
         try:
-            figures.main(dataset_dir, row_dir(outputs, "VA (RenderNet)"), outputs / "fig4.png", dataset=dataset,
-                         gt=gt, conf={"thresholds": thresholds}, overwrite=overwrite)
+            vdir = row_dir(outputs, "VA (RenderNet)")  # its joint retrieval (an augmented one may be beside it)
+            figures.main(dataset_dir, vdir, outputs / "fig4.png", dataset=dataset, gt=gt,
+                         pairs=vdir / f"pairs-query-va-{files['global']}{files['num_retrieved']}.txt",
+                         conf={"thresholds": thresholds}, overwrite=overwrite)
         except provenance.ProvenanceError:
             raise
         except Exception as e:  # a by-product: never lose the table for it

@@ -11,10 +11,12 @@ from scipy.spatial.transform import Rotation
 from hloc_rendernet import build_virtual_db as B
 from hloc_rendernet import io, localize, match_features, pairs_from_overlaps, pairs_from_retrieval
 from hloc_rendernet.build_virtual_db import RenderImageNet
+from hloc_rendernet.datasets import synthetic
 from hloc_rendernet.geometry import pixel_rays, pose_error
 from hloc_rendernet.pose_refinement import PoseRefiner
 from hloc_rendernet.rendernet import RenderNet, save_checkpoint
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
+from bench import bench_va
 from pipelines import rendernet as pipeline
 from conftest import TINY_SETTINGS, TruePoses, copy_outputs
 from test_build_virtual_db import TEACHERS, _copy_files
@@ -202,5 +204,37 @@ def test_ablation_writes_every_row(tiny, tiny_baseline_of, tmp_path, monkeypatch
     assert oracle and all(oracle[q] == [n for n, _ in overlaps[q][:3]] for q in oracle)
     (logs,) = out.glob(f"*_{pipeline.row_slug('Baseline (oracle retrieval)')}.txt_logs.json")
     assert json.loads(logs.read_text())["conf"]["hypotheses"] == "pooled"
+    # augmented retrieval: each query's Baseline pairs first, in order, then only virtual views of the joint top 3
+    vdir = pipeline.row_dir(out, "VA (RenderNet)")
+    real, joint = io.parse_retrieval(out / "pairs-query-vlad3.txt"), io.parse_retrieval(vdir / "pairs-query-va-vlad3.txt")
+    augmented = io.parse_retrieval(vdir / "pairs-query-va-augment-vlad3.txt")
+    joint_pairs, va_queries = joint, sorted(joint)
+    assert set(augmented) == set(real)
+    for q, views in augmented.items():
+        assert views[:len(real[q])] == real[q]
+        assert views[len(real[q]):] == [r for r in joint[q] if r.startswith("virtual/")]
+    # bench_va reads the same folder: recall of each retrieval, virtual inliers, VA minus the per-view control
+    report = bench_va.main(out, tiny)
+    assert report["real_view_agreement"] >= 0.9  # its ray-cast overlaps against the generator's on real views
+    joint = next(v for k, v in report["recall"].items() if "VA (RenderNet)" in k.split(" / "))
+    real_only = next(v for k, v in report["recall"].items() if "Baseline" in k.split(" / "))
+    assert all(real_only[g]["virtual_share"] == [0.0] * 5 for g in real_only)
+    first_virtual = [views[0].startswith("virtual/") for views in joint_pairs.values()]
+    assert joint["all"]["virtual_share"][0] == pytest.approx(100.0 * np.mean(first_virtual))
+    # a virtual view's overlap (rays to the query's points) against the generator's rule (its rendered depth)
+    overlaps = bench_va.Overlaps(tiny, [vdir / "virtual-geometry.h5"])
+    for v in io.list_h5_names(vdir / "virtual-geometry.h5")[:3]:
+        floor, camera, T = overlaps.view(v)
+        depth = synthetic._render(overlaps.scene(floor), camera, T)["depth"]
+        for q in [q for q in va_queries if f"/{floor}_" in q]:
+            points, n_total = overlaps.query(q)
+            rule = synthetic._overlaps(points, np.zeros(len(points), np.int64), np.array([n_total], float), camera, T,
+                                       depth, overlaps.knobs["overlap_depth_tol"])[0]
+            assert overlaps(q, v) == pytest.approx(rule, abs=0.05)
+    va_logs = json.loads(bench_va.row_logs(out, "VA (RenderNet)").read_text())["loc"]
+    ok = [v for v in va_logs.values() if v["success"]]
+    share = 100.0 * sum(v["num_virtual_inliers"] for v in ok) / sum(v["num_inliers"] for v in ok)
+    assert report["inliers"]["VA (RenderNet)"]["all"]["virtual_inliers"] == pytest.approx(share)
+    assert "VA (RenderNet)" in report["minus_control"] and "Baseline" not in report["inliers"]
     # the virtual views of each mode went into their own copies of the features; the baseline's are untouched
     assert not any(n.startswith("virtual/") for n in io.list_h5_names(next(out.glob("feats-*.h5"))))

@@ -94,6 +94,7 @@ from tqdm import tqdm
 
 from . import logger, provenance
 from . import virtual_views as vv
+from .conf import merge_conf
 from .extract_features import load_image, read_image
 from .io import FormatError, atomic_h5, list_h5_names, open_h5, require_file, write_group
 from .render import SourceView, render, select_sources
@@ -614,10 +615,7 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
         ``virtual_conf``; validated with filter_valid unless ``conf['validate']`` is False;
     max_views: build at most this many (after skipping the done ones), e.g. for a smoke test.
     """
-    conf = {**default_conf, **(conf or {}), "mode": mode}
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise ValueError(f"build_virtual_db: unknown conf keys {sorted(unknown)} (known: {sorted(default_conf)})")
+    conf = {**merge_conf(default_conf, conf, "build_virtual_db", whole=("teacher",)), "mode": mode}
     if mode not in MODES:
         raise ValueError(f"Unknown mode {mode!r} (expected one of {MODES})")
     if conf["rendernet_global"] not in ("rendernet_g", "teacher"):

@@ -65,6 +65,7 @@ import numpy as np
 import torch
 
 from . import extract_features, extract_global, localize, logger, match_features, pairs_from_retrieval, provenance
+from .datasets.inloc import IPHONE7_FOCAL
 from .geometry import camera_matrix, rotmat_to_qvec
 from .io import list_h5_names, open_h5, parse_retrieval
 from .teachers import get_model
@@ -590,7 +591,7 @@ def _hloc_match(conf, pairs, features, export_dir=None, matches=None, features_r
     return out
 
 
-INLOC_FOCAL = 4032.0 * 28.0 / 36.0  # localize_inloc's query focal, whatever the image size
+INLOC_FOCAL = IPHONE7_FOCAL  # localize_inloc's query focal, whatever the image size
 
 
 def _inloc_camera_mismatch(dataset, queries: list[str]) -> str | None:

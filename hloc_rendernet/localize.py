@@ -37,10 +37,10 @@ import pycolmap
 from tqdm import tqdm
 
 from . import db_points, logger, provenance
+from .datasets.inloc import view_floor
 from .db_points import interpolate_xyz
 from .geometry import reprojection_inliers, rotmat_to_qvec
 from .io import VIRTUAL_PREFIX, FormatError, find_pair, open_h5, parse_retrieval, require_file, write_poses
-from .pose_refinement import floor_of
 
 confs = {
     "inloc": {
@@ -273,7 +273,7 @@ def localize_query(query: str, camera: dict, retrieved: list[str], world_xyz, fe
             qfeats.setdefault("scores", np.ones(len(kpq), np.float32))
             t_pr = time.perf_counter()
             pooled = {"points2d": p2d, "points3d": p3d, "max_error": ransac_max_error(camera, conf)}
-            T_ref, n_ref, rounds = refiner.refine(qfeats, camera, T, log["num_inliers"], floor_of(best["name"]),
+            T_ref, n_ref, rounds = refiner.refine(qfeats, camera, T, log["num_inliers"], view_floor(best["name"]),
                                                   estimate_pose, conf, pooled)
             log["refinement"] = rounds
             log["refinement_time_s"] = time.perf_counter() - t_pr

@@ -39,6 +39,7 @@ import torch
 
 from .build_virtual_db import SourceProvider, network_inputs, rendernet_local_descriptors
 from .build_virtual_db import default_conf as build_conf
+from .conf import merge_conf
 from .geometry import reprojection_inliers, scale_camera
 from .render import render
 from .rendernet import load_model
@@ -66,12 +67,6 @@ default_conf = {
 ACCEPT_RULES = ("inlier_ratio", "shared_inliers", "more_inliers", "always")
 
 
-def floor_of(name: str) -> Optional[str]:
-    """The floor of a cutout or virtual view name (``.../FLOOR/SCAN/file``), None if it has no such parts."""
-    parts = Path(name).parts
-    return parts[-3] if len(parts) >= 3 else None
-
-
 class PoseRefiner:
     """Renders, describes and matches a virtual view at a coarse pose; see the module docstring.
 
@@ -82,10 +77,7 @@ class PoseRefiner:
 
     def __init__(self, dataset, features: Path, checkpoint: Optional[Path], conf: Optional[dict] = None):
         from .match_features import confs as match_confs
-        conf = {**default_conf, **(conf or {})}
-        unknown = set(conf) - set(default_conf)
-        if unknown:
-            raise ValueError(f"pose refinement: unknown conf keys {sorted(unknown)} (known: {sorted(default_conf)})")
+        conf = merge_conf(default_conf, conf, "pose refinement")
         if conf["accept"] not in ACCEPT_RULES:
             raise ValueError(f"pose refinement: accept must be one of {ACCEPT_RULES}, not {conf['accept']!r}")
         if conf["describe"] not in ("rendernet", "projected"):

@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 
 from . import logger
+from .conf import merge_conf
 from .geometry import camera_matrix
 from .teachers.xfeat import network_size, sample_dense_descriptors
 
@@ -535,10 +536,7 @@ def render_batch(target_cameras: Sequence[dict], target_poses, sources: Sequence
     sources: B lists of SourceViews (the same view may appear in several lists).
     Returns B dicts as :func:`render` returns.
     """
-    conf = {**default_conf, **(conf or {})}
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise ValueError(f"render: unknown conf keys {sorted(unknown)} (known: {sorted(default_conf)})")
+    conf = merge_conf(default_conf, conf, "render")
     B = len(target_cameras)
     if len(sources) != B or len(target_poses) != B:
         raise ValueError(f"render_batch: {B} cameras, {len(target_poses)} poses and {len(sources)} source lists")

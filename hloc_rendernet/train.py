@@ -142,6 +142,7 @@ import yaml
 from tqdm import tqdm
 
 from . import logger, provenance
+from .conf import merge_conf
 from .datasets.scannet import list_scenes, resize_nearest
 from .extract_features import read_image
 from .extract_global import names_tag
@@ -232,19 +233,6 @@ default_conf = {
 }
 
 
-def _merge(base: dict, new: dict, where: str = "conf", strict: bool = True) -> dict:
-    out = copy.deepcopy(base)
-    for k, v in (new or {}).items():
-        if strict and k not in base:
-            raise ValueError(f"train: unknown key {where}.{k} (known: {sorted(base)})")
-        if isinstance(base.get(k), dict) and isinstance(v, dict) and base[k]:
-            open_ = k in ("local", "global")  # teacher confs take the models' own keys
-            out[k] = _merge(base[k], v, f"{where}.{k}", strict=strict and not open_)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
 def load_conf(conf=None) -> dict:
     """The full training conf: the defaults updated with a dict or a YAML file (unknown keys raise)."""
     if isinstance(conf, (str, Path)):
@@ -252,7 +240,7 @@ def load_conf(conf=None) -> dict:
         if not path.is_file():
             raise FileNotFoundError(f"training conf not found: {path}")
         conf = yaml.safe_load(path.read_text()) or {}
-    return _merge(default_conf, conf or {})
+    return merge_conf(default_conf, conf or {}, "train conf", open_sections=("local", "global"))  # teachers: own keys
 
 
 # ---------------------------------------------------------------------------------------------

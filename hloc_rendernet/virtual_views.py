@@ -59,6 +59,7 @@ from . import logger
 from .datasets.inloc import parse_cutout_name
 from .geometry import (SUPPORTED_MODELS, camera_center, camera_matrix, look_at_rotation, pose_matrix,
                        qvec_to_rotmat, rotmat_to_qvec)
+from .conf import merge_conf
 from .io import VIRTUAL_PREFIX, FormatError, camera_model_params
 DIRECTIONS = {"front": 0.0, "left": 90.0, "back": 180.0, "right": 270.0, "center": None}
 CONF_PATH = Path(__file__).resolve().parents[1] / "confs" / "virtual_views.yaml"
@@ -104,15 +105,12 @@ def load_conf(path: Optional[Path] = None, overrides: Optional[dict] = None) -> 
 
 
 def _merge(conf: dict, new: dict, where: str) -> dict:
-    unknown = set(new) - set(default_conf)
-    if unknown:
-        raise ValueError(f"{where}: unknown virtual-view conf keys {sorted(unknown)} (known: {sorted(default_conf)})")
-    out = {**conf, **{k: v for k, v in new.items() if k != "floors"}}
+    """conf updated by new; a floor's section keeps only its own values (floor_conf puts them over the top level)."""
+    flat = {k: v for k, v in default_conf.items() if k != "floors"}
+    out = merge_conf({**conf, "floors": {}}, {k: v for k, v in new.items() if k != "floors"}, where)
     floors = {f: dict(v) for f, v in conf.get("floors", {}).items()}
     for floor, fconf in (new.get("floors") or {}).items():
-        bad = set(fconf or {}) - set(default_conf) - {"floors"}
-        if bad:
-            raise ValueError(f"{where}: unknown conf keys {sorted(bad)} for floor {floor}")
+        merge_conf(flat, fconf or {}, f"{where}: floors.{floor}")  # its keys checked
         floors.setdefault(floor, {}).update(fconf or {})
     out["floors"] = floors
     return out

@@ -24,13 +24,13 @@ training RenderNet on them, and the ``w/o finetune`` network never saw a databas
 from __future__ import annotations
 
 import argparse
-import copy
 import shutil
 from pathlib import Path
 
 from hloc_rendernet import (build_virtual_db, evaluate, extract_features, extract_global, localize, logger,
                             match_features, pairs_from_overlaps, pairs_from_retrieval, provenance, train)
 from hloc_rendernet import virtual_views as vv
+from hloc_rendernet.conf import merge_conf
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import list_h5_names
 from hloc_rendernet.pose_refinement import PoseRefiner, default_conf as refine_defaults
@@ -266,15 +266,18 @@ def run_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, checkpo
                          strict=strict, overwrite=overwrite)
 
 
-def train_conf(dataset_dir: Path, global_model: Path, overrides: dict | None = None, base: Path = TRAIN_CONF) -> dict:
+def train_conf(dataset_dir: Path, global_model: Path, *overrides: dict | None, base: Path = TRAIN_CONF) -> dict:
     """The training conf of the ablation: ``base`` with the dataset's ScanNet-layout sequences for pretraining,
-    its database for fine-tuning, and the database's fitted global model as the global teacher."""
+    its database for fine-tuning, and the database's fitted global model as the global teacher; then each of
+    ``overrides`` over it in turn (:func:`~hloc_rendernet.conf.merge_conf`, as train.load_conf merges)."""
     conf = train.load_conf(base)
     conf["data"].update(scannet_dir=str(Path(dataset_dir) / "scannet"), synthetic=None)
     conf["teachers"]["global"] = {"name": _model_kind(global_model), "model_path": str(global_model)}
     conf["finetune"].update(dataset_dir=str(dataset_dir), global_model_path=str(global_model),
                             pose_cache_dir=str(Path(global_model).parent))  # the pipeline's cutout pose cache
-    return _deep_merge(conf, overrides)
+    for i, more in enumerate(overrides):
+        conf = merge_conf(conf, more, f"training overrides {i + 1}", open_sections=("local", "global"))
+    return conf
 
 
 def _model_kind(global_model: Path) -> str:
@@ -295,18 +298,9 @@ def train_checkpoints(dataset_dir: Path, outputs: Path, global_model: Path, over
         _train(conf, outputs / TRAINED["finetune"][0], overwrite)
         out.update({k: trained_checkpoint(outputs, k) for k in ("pretrain", "finetune")})
     if "render_image" in which:
-        conf = train_conf(dataset_dir, global_model, _deep_merge(overrides, render_image_overrides),
-                          base=RENDER_IMAGE_CONF)
+        conf = train_conf(dataset_dir, global_model, overrides, render_image_overrides, base=RENDER_IMAGE_CONF)
         _train(conf, outputs / TRAINED["render_image"][0], overwrite)
         out["render_image"] = trained_checkpoint(outputs, "render_image")
-    return out
-
-
-def _deep_merge(a: dict | None, b: dict | None) -> dict:
-    """A copy of a with each section of b merged into it (one level: section dicts are updated, values replaced)."""
-    out = copy.deepcopy(a or {})
-    for k, v in (b or {}).items():
-        out[k] = {**out.get(k, {}), **v} if isinstance(v, dict) else v
     return out
 
 

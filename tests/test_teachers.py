@@ -186,7 +186,7 @@ def test_global_model_fit_apply_deterministic_and_retrieves(kind, retrieval_inpu
 def test_global_model_errors(tmp_path):
     with pytest.raises(ValueError, match="Unknown global model"):
         GlobalModel({"name": "netvlad"})
-    with pytest.raises(ValueError, match="Unknown conf keys"):
+    with pytest.raises(ValueError, match="global model .gem.: unknown conf keys"):
         GlobalModel({"name": "gem", "num_words": 3})
     with pytest.raises(RuntimeError, match="not fitted"):
         GlobalModel({"name": "gem"}).transform(np.zeros((1, 64)))

@@ -88,6 +88,13 @@ def parse_cutout_name(name: str) -> CutoutName:
     return CutoutName(parts[-3], parts[-2], match["building"], int(match["yaw"]), int(match["pitch"]))
 
 
+def view_floor(name: str) -> Optional[str]:
+    """The floor of a cutout or virtual view name (``.../FLOOR/SCAN/file``), None if it has no such parts (the
+    floor of a query, whose name has none, is :func:`hloc_rendernet.evaluate.floor_of`'s pattern)."""
+    parts = Path(name).parts
+    return parts[-3] if len(parts) >= 3 else None
+
+
 # ---------------------------------------------------------------------------------------------
 # Images
 

@@ -123,13 +123,17 @@ Built from InLoc's published facts (Taira et al., CVPR 2018; the RenderNet paper
 was run on it; where a value departs from InLoc's, the reason is given.
 
 - Scale. The paper's InLoc has 4,680 database cutouts (36 per scan: 12 yaws x pitch -30/0/30, as here) and 356
-  queries, and hloc retrieves the top 40: 0.85% of the database. ``scans_per_floor`` 36 gives 72 scans and
-  2,592 cutouts (top-40 = 1.5% of them; the ``benchmark`` preset's 576 made it 6.9%), ``queries_per_floor`` 60
-  gives 120 queries. Cutouts are 512 x 384 (InLoc's are 1600 x 1200): generation, extraction and disk scale
+  queries, and hloc retrieves the top 40: 0.85% of the database. ``scans_per_floor`` 42 on DUC1 and 30 on DUC2
+  give 72 scans and 2,592 cutouts (top-40 = 1.5% of them; the ``benchmark`` preset's 576 made it 6.9%),
+  ``queries_per_floor`` 60 gives 120 queries. The scans are split so that both floors have one scan per
+  25 m^2 or so of room floor (DUC1 1,059 m^2 on seed 0, DUC2 742 m^2 with its 50 small rooms): with 36 scans on
+  DUC2's 20 rooms (324 m^2), only 5% of its free floor was 2 m from every scan, so its queries could not be
+  placed as InLoc's are. Cutouts are 512 x 384 (InLoc's are 1600 x 1200): generation, extraction and disk scale
   with the pixels, and the queries are resized to 640 px for XFeat anyway.
 - Retrieval ambiguity as InLoc has it: DUC1 and DUC2 are university floors of many alike offices along
-  corridors with the same furniture, posters and wall finishes in many rooms. ``rooms_per_floor`` 20 along one
-  corridor, ``texture_repeat_prob`` 0.6 (0.35 elsewhere): most materials and posters recur in other rooms.
+  corridors with the same furniture, posters and wall finishes in many rooms. ``rooms_per_floor`` 20 (DUC1's
+  large rooms) and 50 (DUC2's small ones) along one corridor, ``texture_repeat_prob`` 0.6 (0.35 elsewhere):
+  most materials and posters recur in other rooms.
 - What real scans have. InLoc's cutouts come from a terrestrial laser scanner; each scan was registered to the
   building by GICP (``P_after_GICP``), which leaves an error of a few centimetres and tenths of a degree:
   ``registration_error`` (0.03 m, 0.3 degrees) per axis. Laser returns are noisy (``depth_noise`` 5 mm + 0.2%) and
@@ -167,6 +171,7 @@ from .. import logger
 from ..geometry import (camera_center, camera_matrix, invert_pose, look_at_rotation, make_camera,
                         pose_matrix, scale_camera)
 from ..io import write_intrinsics, write_poses
+from .inloc import IPHONE7_FOCAL
 
 GENERATOR_VERSION = "3"
 
@@ -1496,7 +1501,7 @@ def cutout_name(floor: str, scan_id: str, yaw: int, pitch: int) -> str:
 def query_camera() -> dict:
     """hloc's iPhone 7 camera of InLoc's queries: f = 4032 * 28 / 36, centred principal point."""
     w, h = QUERY_SIZE
-    return make_camera(w, h, w * 28.0 / 36.0, cx=w / 2, cy=h / 2)
+    return make_camera(w, h, IPHONE7_FOCAL * w / 4032.0, cx=w / 2, cy=h / 2)
 
 
 def camera_rays(camera: dict, cam_from_world: np.ndarray):

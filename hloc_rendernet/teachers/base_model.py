@@ -11,6 +11,8 @@ from abc import ABCMeta, abstractmethod
 
 from torch import nn
 
+from ..conf import merge_conf
+
 
 class BaseModel(nn.Module, metaclass=ABCMeta):
     default_conf: dict = {}
@@ -18,11 +20,9 @@ class BaseModel(nn.Module, metaclass=ABCMeta):
 
     def __init__(self, conf: dict | None = None):
         super().__init__()
-        unknown = set(conf or {}) - set(self.default_conf) - {"name"}
-        if unknown:
-            raise ValueError(f"{type(self).__name__}: unknown conf keys {sorted(unknown)} "
-                             f"(known: {sorted(self.default_conf)})")
-        self.conf = conf = {**self.default_conf, **(conf or {})}
+        named = {k: v for k, v in (conf or {}).items() if k != "name"}  # hloc's confs name their model
+        self.conf = conf = {**merge_conf(self.default_conf, named, type(self).__name__),
+                            **({"name": conf["name"]} if conf and "name" in conf else {})}
         self.required_inputs = list(self.required_inputs)
         self._init(conf)
 

@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from .. import logger
+from ..conf import merge_conf
 from .base_model import BaseModel
 from .xfeat import XFeat
 
@@ -140,10 +141,7 @@ class GlobalModel:
         kind = conf.get("name")
         if kind not in DEFAULTS:
             raise ValueError(f"Unknown global model {kind!r} (known: {sorted(DEFAULTS)})")
-        unknown = set(conf) - set(DEFAULTS[kind])
-        if unknown:
-            raise ValueError(f"Unknown conf keys for global model {kind!r}: {sorted(unknown)}")
-        self.conf = {**DEFAULTS[kind], **conf}
+        self.conf = merge_conf(DEFAULTS[kind], conf, f"global model {kind!r}")
         self.kind = kind
         self.codebook: np.ndarray | None = None
         self.mean: np.ndarray | None = None

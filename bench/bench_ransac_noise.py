@@ -43,13 +43,13 @@ def checkpoints_of(outputs: Path, rows, given: dict | None = None) -> dict:
     out = {}
     for row in rows:
         spec = pipeline.ROWS[row]
-        if spec is None or spec["checkpoint"] is None or spec["checkpoint"] in (given or {}):
+        if spec.kind != "va" or spec.checkpoint in (given or {}):
             continue
-        path = pipeline.trained_checkpoint(outputs, spec["checkpoint"])
+        path = pipeline.trained_checkpoint(outputs, spec.checkpoint)
         if not path.exists():
-            raise FileNotFoundError(f"row {row!r} needs the {spec['checkpoint']} checkpoint, not in "
+            raise FileNotFoundError(f"row {row!r} needs the {spec.checkpoint} checkpoint, not in "
                                     f"{path.parent}: run the ablation (pipelines.synthetic --ablation) first")
-        out[spec["checkpoint"]] = path
+        out[spec.checkpoint] = path
     return out
 
 
@@ -65,7 +65,7 @@ def localize_with_seed(dataset, files: dict, outputs: Path, row: str, checkpoint
     """The row's localization with RANSAC seed ``seed`` into results (kept if it was written with that seed and,
     for a PR row, the refinement conf the row uses now)."""
     logs = Path(f"{results}_logs.json")
-    pr_row = (pipeline.ROWS[row] or {}).get("pr")
+    pr_row = pipeline.ROWS[row].pr
     refinement = pipeline.refinement_conf(files) if pr_row else None
     if results.exists() and logs.exists():
         written = json.loads(logs.read_text())
@@ -78,7 +78,7 @@ def localize_with_seed(dataset, files: dict, outputs: Path, row: str, checkpoint
             provenance.check_owned(path, "localize", "results file")
             provenance.remove(path)
     loc_conf = {"ransac_seed": seed}
-    if pipeline.ROWS[row] is None:  # the stock Baseline: our localize with localize_inloc's pooled PnP
+    if pipeline.ROWS[row].kind == "stock":  # the stock Baseline: our localize with localize_inloc's pooled PnP
         return localize.main(dataset.root, files["pairs"], files["features"], files["matches"], results,
                              dataset=dataset, conf=loc_conf)
     return pipeline.localize_row(dataset, files, outputs, row, checkpoints, results, loc_conf=loc_conf,
@@ -162,7 +162,7 @@ def main(outputs: Path, dataset_dir: Path, seeds=(0, 1, 2, 3), rows=DEFAULT_ROWS
         raise FileNotFoundError(f"checkpoints not found: {missing}")
     checkpoints = {**checkpoints_of(outputs, rows, given=checkpoints or {}), **(checkpoints or {})}
     for row in rows:
-        if (pipeline.ROWS[row] or {}).get("mode") is not None:
+        if pipeline.ROWS[row].kind == "va":
             check_virtual_database(outputs, row)
     dataset = dataset or InLocDataset(dataset_dir, cache_dir=outputs)
     files = pipeline.database_files(dataset, outputs, **{k: v for k, v in settings.items() if v is not None})

@@ -96,6 +96,7 @@ from . import logger, provenance
 from . import virtual_views as vv
 from .conf import merge_conf
 from .extract_features import load_image, read_image
+from .extract_global import model_path_of
 from .io import FormatError, atomic_h5, list_h5_names, open_h5, require_file, write_group
 from .render import SourceView, render, select_sources
 from .rendernet import KEYPOINT_FORMS, keypoint_descriptors, load_checkpoint, load_model
@@ -625,7 +626,7 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     require_file(features, "features file")
     require_file(global_features, "global features file")
     global_model_path = Path(global_model) if global_model is not None else \
-        global_features.with_name(global_features.stem + "-model.npz")
+        model_path_of(global_features)
     if not global_model_path.is_file():
         raise FileNotFoundError(f"fitted global model not found: {global_model_path} (extract_global saves it beside "
                                 f"{global_features}; pass global_model otherwise)")

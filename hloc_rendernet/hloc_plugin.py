@@ -381,7 +381,7 @@ def fit_global(conf, image_dir: Path, db_list, local_features: Path | None = Non
             if export_dir is None:
                 raise ValueError("Give model_path, global_path or export_dir")
             global_path = Path(export_dir, conf["output"] + ".h5")
-        model_path = Path(global_path).with_name(Path(global_path).stem + "-model.npz")
+        model_path = extract_global.model_path_of(global_path)
     model_path = Path(model_path)
     kind = conf["model"]["name"]
     if kind == "vlad" and local_features is None:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 from hloc_rendernet import (build_virtual_db, evaluate, extract_features, extract_global, localize, logger,
@@ -45,32 +46,59 @@ TEACHER_GLOBAL = {"rendernet_global": "teacher", "projected_global": "teacher"}
 # set (the demo seeds); the "Baseline (per-view hypotheses)" row gives the stock baseline the same PnP, so that
 # the table separates what VA adds from what the PnP adds.
 VA_LOCALIZATION = {"hypotheses": "per_view"}
-# Row name -> spec. None: the stock baseline (pipelines.inloc; hloc's localize_inloc where hloc is installed).
-# mode None: the baseline's own files localized by our localize with the VA rows' PnP (localization_conf).
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of the ablation table.
+
+    kind: ``stock`` (pipelines.inloc: hloc's localize_inloc where hloc is installed), ``baseline`` (the baseline's
+    own files localized by our localize) or ``va`` (a virtual database: build_virtual_db's ``mode`` with the
+    ``checkpoint`` trained for it, its ``build`` conf as (key, value) pairs, ``tag`` in its folder's name, PR when
+    ``pr``, its ``retrieval`` of :data:`VA_RETRIEVALS`). pairs: ``retrieval`` (the baseline's) or ``oracle``
+    (pairs_from_overlaps). pnp: ``stock`` (localize_inloc's pooled RANSAC) or ``va`` (:data:`VA_LOCALIZATION`).
+    """
+
+    kind: str
+    mode: str | None = None
+    checkpoint: str | None = None
+    pr: bool = False
+    build: tuple = ()
+    tag: str = ""
+    pairs: str = "retrieval"
+    pnp: str = "va"
+    retrieval: str = "joint"
+
+    def __post_init__(self):
+        if self.kind not in ("stock", "baseline", "va"):
+            raise ValueError(f"row kind must be stock, baseline or va, not {self.kind!r}")
+        if (self.kind == "va") != (self.mode is not None and self.checkpoint is not None):
+            raise ValueError("a va row, and only a va row, has a mode and a checkpoint")
+
+
+def _va(mode: str, checkpoint: str = "finetune", pr: bool = False, build: dict = TEACHER_GLOBAL, **kw) -> Row:
+    return Row("va", mode, checkpoint, pr, tuple(sorted(build.items())), **kw)
+
+
 ROWS = {
-    "Baseline": None,
-    "VA (RenderImageNet)": {"mode": "render_image", "checkpoint": "render_image", "pr": False, "build": {}},
-    "VA (RenderNet)": {"mode": "rendernet", "checkpoint": "finetune", "pr": False, "build": TEACHER_GLOBAL},
-    "VA + PR (full RenderNet)": {"mode": "rendernet", "checkpoint": "finetune", "pr": True, "build": TEACHER_GLOBAL},
-    "VA (RenderNet w/o local)": {"mode": "projected", "checkpoint": "finetune", "pr": False, "build": TEACHER_GLOBAL},
-    "VA (RenderNet w/o finetune)": {"mode": "rendernet", "checkpoint": "pretrain", "pr": False,
-                                    "build": TEACHER_GLOBAL},
+    "Baseline": Row("stock", pnp="stock"),
+    "VA (RenderImageNet)": _va("render_image", "render_image", build={}),
+    "VA (RenderNet)": _va("rendernet"),
+    "VA + PR (full RenderNet)": _va("rendernet", pr=True),
+    "VA (RenderNet w/o local)": _va("projected"),
+    "VA (RenderNet w/o finetune)": _va("rendernet", "pretrain"),
     # not rows of the paper: retrieval of the virtual views by the learned RenderNet_G (the paper's design), and
     # the baseline with the VA rows' PnP
-    "VA (RenderNet, learned RenderNet_G)": {"mode": "rendernet", "checkpoint": "finetune", "pr": False,
-                                            "build": {"rendernet_global": "rendernet_g"}, "tag": "-g"},
-    "Baseline (per-view hypotheses)": {"mode": None, "checkpoint": None, "pr": False},
+    "VA (RenderNet, learned RenderNet_G)": _va("rendernet", build={"rendernet_global": "rendernet_g"}, tag="-g"),
+    "Baseline (per-view hypotheses)": Row("baseline"),
     # the other retrieval of VA (pairs_from_retrieval.augment): the Baseline's real top-k kept, the virtual views of
     # the joint ranking added (issue 13's va_retrieval: augment; the rows above are its "joint", the paper's)
-    "VA (RenderNet, augmented retrieval)": {"mode": "rendernet", "checkpoint": "finetune", "pr": False,
-                                            "build": TEACHER_GLOBAL, "retrieval": "augment"},
-    "VA + PR (full RenderNet, augmented retrieval)": {"mode": "rendernet", "checkpoint": "finetune", "pr": True,
-                                                      "build": TEACHER_GLOBAL, "retrieval": "augment"},
+    "VA (RenderNet, augmented retrieval)": _va("rendernet", retrieval="augment"),
+    "VA + PR (full RenderNet, augmented retrieval)": _va("rendernet", pr=True, retrieval="augment"),
     # the stock Baseline's matching and pooled PnP on perfect retrieval: the num_retrieved cutouts that see most of
     # each query (query_overlaps.txt of a generated dataset; pairs_from_overlaps). Its gap to the Baseline is what
     # retrieval costs the Baseline (issue 13: the preset is tuned with the Baseline and this row only).
-    "Baseline (oracle retrieval)": {"mode": None, "checkpoint": None, "pr": False, "pairs": "oracle",
-                                    "pnp": "stock"},
+    "Baseline (oracle retrieval)": Row("baseline", pairs="oracle", pnp="stock"),
 }
 VA_RETRIEVALS = ("joint", "augment")
 PAPER_ROWS = ("Baseline", "VA (RenderImageNet)", "VA (RenderNet)", "VA + PR (full RenderNet)",
@@ -86,7 +114,7 @@ RENDER_IMAGE_CONF = TRAIN_CONF.with_name("train_render_image_cpu.yaml")
 def row_dir(outputs: Path, row: str) -> Path:
     """The folder of a VA row's virtual database (shared by the rows with the same mode, checkpoint and tag)."""
     spec = ROWS[row]
-    return Path(outputs) / "virtual" / f"{spec['mode']}-{spec['checkpoint']}{spec.get('tag', '')}"
+    return Path(outputs) / "virtual" / f"{spec.mode}-{spec.checkpoint}{spec.tag}"
 
 
 def trained_checkpoint(outputs: Path, key: str) -> Path:
@@ -119,7 +147,7 @@ def database_files(dataset: InLocDataset, outputs: Path, local: str = inloc.DEFA
     matches = match_features.main(match_features.confs[matcher], pairs, features, outputs,
                                   matches=outputs / f"matches-{local}-{matcher}_{pairs.stem}.h5", overwrite=overwrite)
     return {"features": Path(features), "global_features": Path(global_feats),
-            "global_model": Path(global_feats).with_name(Path(global_feats).stem + "-model.npz"),
+            "global_model": extract_global.model_path_of(global_feats),
             "pairs": pairs, "matches": Path(matches), "db_names": db_names, "query_names": query_names,
             "local": local, "global": global_, "matcher": matcher, "num_retrieved": num_retrieved}
 
@@ -205,25 +233,24 @@ def localize_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, ch
     OUTPUTS/virtual, built or reused); returns ``results``. loc_conf: over :func:`localization_conf`."""
     spec = ROWS[row]
     loc_conf = {**localization_conf(row), **(loc_conf or {})}
-    if spec["mode"] is None:  # a baseline with our localize: the baseline's features and matches
-        pairs = oracle_pairs(dataset, files, outputs, overwrite) if spec.get("pairs") == "oracle" else files["pairs"]
+    if spec.kind != "va":  # a baseline with our localize: the baseline's features and matches
+        pairs = oracle_pairs(dataset, files, outputs, overwrite) if spec.pairs == "oracle" else files["pairs"]
         return localize.main(dataset.root, pairs, files["features"], files["matches"], results,
                              dataset=dataset, conf={**loc_conf, "fallback_to_retrieved": fallback},
                              overwrite=overwrite)
-    ckpt = checkpoints.get(spec["checkpoint"])
+    ckpt = checkpoints.get(spec.checkpoint)
     vdir = row_dir(outputs, row)  # VA + PR shares the virtual database of the VA row
-    vdb = virtual_database(dataset, files, vdir, ckpt, spec["mode"], {**spec["build"], **(build_conf or {})},
+    vdb = virtual_database(dataset, files, vdir, ckpt, spec.mode, {**dict(spec.build), **(build_conf or {})},
                            virtual_conf, overwrite)
-    refiner = PoseRefiner(dataset, vdb["features"], ckpt, refinement_conf(files, refine_conf)) if spec["pr"] else None
+    refiner = PoseRefiner(dataset, vdb["features"], ckpt, refinement_conf(files, refine_conf)) if spec.pr else None
     return localize_va(dataset, files, vdb, vdir, results, refiner, fallback=fallback, loc_conf=loc_conf,
-                       retrieval=spec.get("retrieval", "joint"), overwrite=overwrite)
+                       retrieval=spec.retrieval, overwrite=overwrite)
 
 
 def localization_conf(row: str) -> dict:
     """The localize conf a row runs with: localize_inloc's pooled PnP for the stock Baseline, the VA rows' PnP
     (:data:`VA_LOCALIZATION`) for every other row."""
-    stock = ROWS[row] is None or ROWS[row].get("pnp") == "stock"
-    return {**localize.confs["inloc"], **({} if stock else VA_LOCALIZATION)}
+    return {**localize.confs["inloc"], **({} if ROWS[row].pnp == "stock" else VA_LOCALIZATION)}
 
 
 def oracle_pairs(dataset: InLocDataset, files: dict, outputs: Path, overwrite: bool = False) -> Path:
@@ -347,14 +374,14 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
     dataset = InLocDataset(dataset_dir, cache_dir=outputs)
     files = database_files(dataset, outputs, **{k: v for k, v in inloc_kwargs.items() if v is not None},
                            overwrite=overwrite)
-    need = {ROWS[r]["checkpoint"] for r in rows if ROWS[r] is not None and ROWS[r]["checkpoint"] is not None}
+    need = {ROWS[r].checkpoint for r in rows if ROWS[r].kind == "va"}
     checkpoints = dict(checkpoints or {})
     missing = tuple(sorted(need - set(checkpoints)))
     if missing:
         checkpoints.update(train_checkpoints(dataset_dir, outputs, files["global_model"], train_overrides,
                                              which=missing, overwrite=overwrite))
     for row in rows:
-        if ROWS[row] is not None:
+        if ROWS[row].kind != "stock":
             results[row] = run_row(dataset, files, outputs, row, checkpoints, gt, refine_conf, build_conf,
                                    virtual_conf, thresholds, strict, overwrite)
     if gt is not None:

@@ -61,6 +61,7 @@ from .geometry import (SUPPORTED_MODELS, camera_center, camera_matrix, look_at_r
                        qvec_to_rotmat, rotmat_to_qvec)
 from .conf import merge_conf
 from .io import VIRTUAL_PREFIX, FormatError, camera_model_params
+
 DIRECTIONS = {"front": 0.0, "left": 90.0, "back": 180.0, "right": 270.0, "center": None}
 CONF_PATH = Path(__file__).resolve().parents[1] / "confs" / "virtual_views.yaml"
 

@@ -33,6 +33,7 @@ from hloc_rendernet import evaluate, logger, provenance
 from hloc_rendernet.datasets import synthetic
 from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.io import VIRTUAL_PREFIX, FormatError, open_h5, parse_retrieval, require_file
+from hloc_rendernet.pairs_from_overlaps import read_overlaps
 from pipelines.rendernet import ROWS, row_slug
 
 KS = (1, 5, 10, 20, 40)
@@ -51,7 +52,7 @@ class Overlaps:
     def __init__(self, dataset_dir: Path, virtual_geometry: list[Path]):
         self.dataset_dir = Path(dataset_dir)
         self.knobs, self.seed = synthetic.dataset_knobs(self.dataset_dir)
-        self.scenes, self.points, self.cache = {}, {}, {}
+        self.scenes, self.points, self.views, self.cache = {}, {}, {}, {}
         self.geometry = [Path(p) for p in virtual_geometry]
         self.cutout_camera = synthetic.cutout_camera(self.knobs)
 
@@ -69,11 +70,18 @@ class Overlaps:
         return self.points[name]
 
     def view(self, name: str) -> tuple[str, dict, np.ndarray]:
-        """(floor, camera, cam_from_world) of a retrieved view: a cutout's true pose, a virtual view's recorded one."""
-        if not name.startswith(VIRTUAL_PREFIX):
-            c = parse_cutout_name(name)
-            scans = dict(self.scene(c.floor).scans)
-            return c.floor, self.cutout_camera, synthetic.cutout_pose(scans[c.scan], c.yaw, c.pitch)
+        """(floor, camera, cam_from_world) of a retrieved view: a cutout's true pose, a virtual view's recorded one
+        (read once: a view is retrieved by many queries)."""
+        if name not in self.views:
+            self.views[name] = self._cutout(name) if not name.startswith(VIRTUAL_PREFIX) else self._virtual(name)
+        return self.views[name]
+
+    def _cutout(self, name: str):
+        c = parse_cutout_name(name)
+        world_from_scan = dict(self.scene(c.floor).scans)[c.scan]
+        return c.floor, self.cutout_camera, synthetic.cutout_pose(world_from_scan, c.yaw, c.pitch)
+
+    def _virtual(self, name: str):
         for path in self.geometry:
             with open_h5(path, what="virtual geometry file") as fd:
                 if name in fd:
@@ -88,22 +96,20 @@ class Overlaps:
         if key not in self.cache:
             floor, camera, T = self.view(view)
             points, n_total = self.query(query)
-            q_floor = Path(query).name.split("_IMG_")[0]
-            self.cache[key] = 0.0 if floor != q_floor else synthetic.view_overlap(
+            self.cache[key] = 0.0 if floor != evaluate.floor_of(query) else synthetic.view_overlap(
                 self.scene(floor), points, n_total, camera, T, self.knobs["overlap_depth_tol"])
         return self.cache[key]
 
 
 def recall_table(retrieval: dict[str, list[str]], right, queries: list[str], ks=KS) -> dict:
     """{group: {"recall": [% per k], "virtual_share": [% of the top k], "first_right_virtual": %}} per floor."""
-    groups = defaultdict(list)
+    groups = defaultdict(list)  # {floor or "all": [query]}
     for q in queries:
-        views = retrieval.get(q, [])
-        groups[evaluate.floor_of(q) or "other"].append(views)
-        groups["all"].append(views)
+        groups[evaluate.floor_of(q) or "other"].append(q)
+        groups["all"].append(q)
     out = {}
-    for g, lists in sorted(groups.items(), key=lambda kv: (kv[0] == "all", kv[0])):
-        qs = [q for q in queries if g == "all" or evaluate.floor_of(q) == g]
+    for g, qs in sorted(groups.items(), key=lambda kv: (kv[0] == "all", kv[0])):
+        lists = [retrieval.get(q, []) for q in qs]
         firsts = [next((i for i, v in enumerate(vs) if right(q, v)), None) for q, vs in zip(qs, lists)]
         out[g] = {"recall": [100.0 * sum(f is not None and f < k for f in firsts) / len(qs) for k in ks],
                   "virtual_share": [100.0 * np.mean([np.mean([v.startswith(VIRTUAL_PREFIX) for v in vs[:k]])
@@ -165,16 +171,13 @@ def main(outputs: Path, dataset_dir: Path | None = None, rows=None, min_overlap:
     recall = {" / ".join(rs): recall_table(views[p], right, queries) for p, rs in retrievals.items()}
 
     # the check: the ray-cast overlaps of the real views against the generator's query_overlaps.txt
-    truth = defaultdict(float)
-    for line in (dataset_dir / "query_overlaps.txt").read_text().splitlines():
-        q, r, value = line.split()
-        truth[(q, r)] = float(value)
+    truth = defaultdict(float, {(q, r): v for q, views in read_overlaps(dataset_dir / "query_overlaps.txt").items()
+                                for r, v in views})
     real = [(q, v) for q, v in overlaps.cache if not v.startswith(VIRTUAL_PREFIX)]
     agree = np.mean([(truth[k] >= min_overlap) == right(*k) for k in real]) if real else float("nan")
     diff = np.median([abs(truth[k] - overlaps.cache[k]) for k in real]) if real else float("nan")
 
     inliers = {row: inlier_share(lg, queries) for row, lg in logs.items() if lg.get("virtual_geometry")}
-    names = [t for t in thresholds["values"]]
     deltas = {}
     if control in evaluations:
         for row in inliers:
@@ -184,7 +187,7 @@ def main(outputs: Path, dataset_dir: Path | None = None, rows=None, min_overlap:
     report = {"min_overlap": min_overlap, "thresholds": thresholds, "queries": len(queries),
               "real_view_agreement": float(agree), "real_view_median_abs_difference": float(diff),
               "recall": recall, "inliers": inliers, "control": control, "minus_control": deltas}
-    print_report(report, names)
+    print_report(report, thresholds["values"])
     if json_path is not None:
         rec = provenance.guard(Path(json_path), "bench_va", {"eval": provenance.file_identity(eval_path)},
                                conf={"min_overlap": min_overlap, "control": control, "rows": rows},

@@ -25,18 +25,15 @@ def merge_conf(defaults: dict, overrides: Optional[dict], where: str, open_secti
         return copy.deepcopy(defaults)
     if not isinstance(overrides, dict):
         raise ValueError(f"{where}: expected a mapping of conf keys, got {type(overrides).__name__}")
-    open_sections, whole = set(open_sections), set(whole)
-    unknown = set(overrides) - set(defaults)
-    if unknown:
-        raise ValueError(f"{where}: unknown conf keys {sorted(unknown)} (known: {sorted(defaults)})")
-    return _merge(defaults, overrides, where, open_sections, whole, strict=True)
+    return _merge(defaults, overrides, where, set(open_sections), set(whole), strict=True)
 
 
 def _merge(defaults: dict, overrides: dict, where: str, open_sections: set, whole: set, strict: bool) -> dict:
+    unknown = set(overrides) - set(defaults)
+    if strict and unknown:
+        raise ValueError(f"{where}: unknown conf keys {sorted(unknown)} (known: {sorted(defaults)})")
     out = copy.deepcopy(defaults)
     for key, value in overrides.items():
-        if strict and key not in defaults:
-            raise ValueError(f"{where}: unknown conf key {key!r} (known: {sorted(defaults)})")
         base = defaults.get(key)
         if isinstance(base, dict) and base and isinstance(value, dict) and key not in whole:
             out[key] = _merge(base, value, f"{where}.{key}", open_sections, whole,

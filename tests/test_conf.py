@@ -17,8 +17,9 @@ def test_merge_is_deep_and_copies():
 
 
 @pytest.mark.parametrize("overrides, message", [({"b": 1}, r"conf: unknown conf keys \['b'\]"),
-                                                ({"section": {"w": 1}}, r"conf.section: unknown conf key 'w'"),
-                                                ({"section": {"y": {"q": 1}}}, r"conf.section.y: unknown conf key 'q'")])
+                                                ({"section": {"w": 1}}, r"conf.section: unknown conf keys \['w'\]"),
+                                                ({"section": {"y": {"q": 1}}},
+                                                 r"conf.section.y: unknown conf keys \['q'\]")])
 def test_unknown_keys_name_where(overrides, message):
     with pytest.raises(ValueError, match=message):
         merge_conf(DEFAULTS, overrides, "conf")
@@ -28,7 +29,7 @@ def test_whole_and_open_sections():
     assert merge_conf(DEFAULTS, {"teacher": {"name": "sp"}}, "c", whole=("teacher",))["teacher"] == {"name": "sp"}
     out = merge_conf(DEFAULTS, {"model": {"dim": 4, "own_key": 1}}, "c", open_sections=("model",))
     assert out["model"] == {"name": "m", "dim": 4, "own_key": 1}
-    with pytest.raises(ValueError, match="c.model: unknown conf key 'own_key'"):
+    with pytest.raises(ValueError, match=r"c.model: unknown conf keys \['own_key'\]"):
         merge_conf(DEFAULTS, {"model": {"own_key": 1}}, "c")
     with pytest.raises(ValueError, match="expected a mapping"):
         merge_conf(DEFAULTS, ["a"], "c")

@@ -208,7 +208,6 @@ def test_ablation_writes_every_row(tiny, tiny_baseline_of, tmp_path, monkeypatch
     vdir = pipeline.row_dir(out, "VA (RenderNet)")
     real, joint = io.parse_retrieval(out / "pairs-query-vlad3.txt"), io.parse_retrieval(vdir / "pairs-query-va-vlad3.txt")
     augmented = io.parse_retrieval(vdir / "pairs-query-va-augment-vlad3.txt")
-    joint_pairs, va_queries = joint, sorted(joint)
     assert set(augmented) == set(real)
     for q, views in augmented.items():
         assert views[:len(real[q])] == real[q]
@@ -216,17 +215,17 @@ def test_ablation_writes_every_row(tiny, tiny_baseline_of, tmp_path, monkeypatch
     # bench_va reads the same folder: recall of each retrieval, virtual inliers, VA minus the per-view control
     report = bench_va.main(out, tiny)
     assert report["real_view_agreement"] >= 0.9  # its ray-cast overlaps against the generator's on real views
-    joint = next(v for k, v in report["recall"].items() if "VA (RenderNet)" in k.split(" / "))
-    real_only = next(v for k, v in report["recall"].items() if "Baseline" in k.split(" / "))
-    assert all(real_only[g]["virtual_share"] == [0.0] * 5 for g in real_only)
-    first_virtual = [views[0].startswith("virtual/") for views in joint_pairs.values()]
-    assert joint["all"]["virtual_share"][0] == pytest.approx(100.0 * np.mean(first_virtual))
+    joint_recall = next(v for k, v in report["recall"].items() if "VA (RenderNet)" in k.split(" / "))
+    real_recall = next(v for k, v in report["recall"].items() if "Baseline" in k.split(" / "))
+    assert all(real_recall[g]["virtual_share"] == [0.0] * 5 for g in real_recall)
+    first_virtual = [views[0].startswith("virtual/") for views in joint.values()]
+    assert joint_recall["all"]["virtual_share"][0] == pytest.approx(100.0 * np.mean(first_virtual))
     # a virtual view's overlap (rays to the query's points) against the generator's rule (its rendered depth)
     overlaps = bench_va.Overlaps(tiny, [vdir / "virtual-geometry.h5"])
     for v in io.list_h5_names(vdir / "virtual-geometry.h5")[:3]:
         floor, camera, T = overlaps.view(v)
         depth = synthetic._render(overlaps.scene(floor), camera, T)["depth"]
-        for q in [q for q in va_queries if f"/{floor}_" in q]:
+        for q in [q for q in sorted(joint) if f"/{floor}_" in q]:
             points, n_total = overlaps.query(q)
             rule = synthetic._overlaps(points, np.zeros(len(points), np.int64), np.array([n_total], float), camera, T,
                                        depth, overlaps.knobs["overlap_depth_tol"])[0]

@@ -54,6 +54,9 @@ confs = {
         # retrieved view, every hypothesis scored on the pooled correspondences (see estimate_pose).
         "hypotheses": "pooled",
         "refine_iterations": 3,  # per_view: re-select the pooled inliers and refine, at most this many times
+        # per_view: the inlier ratio a view's own RANSAC is sized for (COLMAP caps its trials at what this ratio
+        # needs for the RANSAC confidence); None: the pooled RANSAC's (pycolmap's 0.1, i.e. its 10,000 trials)
+        "per_view_min_inlier_ratio": None,
     },
 }
 
@@ -166,6 +169,10 @@ def _best_of_views(points2d, points3d, groups, camera, conf, pooled):
     """
     max_error = ransac_max_error(camera, conf)
     cam, options = _colmap_camera(camera), _estimation_options(camera, conf)
+    if conf.get("per_view_min_inlier_ratio") is not None:
+        # Why: a wrong view has almost no inliers and its RANSAC runs all its trials (most of the per-view cost);
+        # a view that can win has a ratio far above pycolmap's 0.1, and COLMAP sizes its trials from this ratio.
+        options.ransac.min_inlier_ratio = float(conf["per_view_min_inlier_ratio"])
     p2d = np.ascontiguousarray(points2d + 0.5, dtype=np.float64)
     p3d = np.ascontiguousarray(points3d, dtype=np.float64)
     candidates = [pooled[0]] if pooled is not None else []

@@ -66,7 +66,8 @@ Building
     accent_wall_prob        probability that one wall of a room gets a material of its own.
     texture_repeat_prob     probability that a new wall / floor / furniture material or poster
                             reuses one already used on the floor (same photo, same scale):
-                            the main source of retrieval ambiguity, as in InLoc.
+                            the main source of retrieval ambiguity, as in InLoc. One number, or a
+                            dict by floor with a ``scannet`` entry for the training sequences.
 Changes between the scans and the queries
     furniture_moved_frac    fraction of furniture items moved in the query-time world.
     furniture_removed_frac  share of the moved items that are removed instead of moved.
@@ -132,8 +133,11 @@ was run on it; where a value departs from InLoc's, the reason is given.
   with the pixels, and the queries are resized to 640 px for XFeat anyway.
 - Retrieval ambiguity as InLoc has it: DUC1 and DUC2 are university floors of many alike offices along
   corridors with the same furniture, posters and wall finishes in many rooms. ``rooms_per_floor`` 20 (DUC1's
-  large rooms) and 50 (DUC2's small ones) along one corridor, ``texture_repeat_prob`` 0.6 (0.35 elsewhere):
-  most materials and posters recur in other rooms.
+  large rooms) and 50 (DUC2's small ones) along one corridor; ``texture_repeat_prob`` 0.9 on DUC1, 0.45 on
+  DUC2 (0.6 for the training sequences, 0.35 in the other presets): most materials and posters recur in other
+  rooms. Tuned with the Baseline and the oracle row only (docs/inloc.md): at 0.6 on both floors, seed 0 gave
+  DUC1 a real-only recall@40 of 83% (its large rooms were still told apart) and DUC2, whose 50 small rooms
+  are alike by their size alone, a Baseline of 10% at (1 m, 10 deg).
 - What real scans have. InLoc's cutouts come from a terrestrial laser scanner; each scan was registered to the
   building by GICP (``P_after_GICP``), which leaves an error of a few centimetres and tenths of a degree:
   ``registration_error`` (0.03 m, 0.3 degrees) per axis. Laser returns are noisy (``depth_noise`` 5 mm + 0.2%) and
@@ -274,7 +278,7 @@ PRESETS["inloc"] = {**PRESETS["benchmark"],
                     "rooms_per_floor": {"DUC1": 20, "DUC2": 50},
                     "scans_per_floor": {"DUC1": 42, "DUC2": 30},
                     "scan_spacing": 3.0,
-                    "texture_repeat_prob": 0.6,
+                    "texture_repeat_prob": {"DUC1": 0.9, "DUC2": 0.45, "scannet": 0.6},
                     "queries_per_floor": 60,
                     "query_max_scan_dist": 4.0,
                     "registration_error": (0.03, 0.3),
@@ -1180,7 +1184,8 @@ def _build_scene(knobs: dict, seed: int, name: str, style: dict, n_rooms: int) -
     rooms, walls = _layout(rng_layout, style, n_rooms)
     _add_openings(rng_layout, walls, rooms, style, knobs, height)
 
-    M = _Materials(rng_mat, knobs["texture_repeat_prob"])
+    repeat_floor = "scannet" if name.startswith("scannet-") else name  # training scenes share one entry
+    M = _Materials(rng_mat, per_floor(knobs["texture_repeat_prob"], repeat_floor))
 
     def new_wall():
         if rng_mat.random() < knobs["bare_wall_prob"]:

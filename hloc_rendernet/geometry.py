@@ -1,6 +1,6 @@
 """Cameras, poses and (un)projection.
 
-Conventions (the hloc contract, see DESIGN.md):
+Conventions (the hloc contract, see docs/design.md):
 - a camera is a COLMAP-style dict ``{"model", "width", "height", "params"}`` with models
   ``SIMPLE_PINHOLE`` (f, cx, cy) or ``PINHOLE`` (fx, fy, cx, cy), principal point in
   COLMAP's convention (the top-left corner of the image is (0, 0));

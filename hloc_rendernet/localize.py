@@ -325,7 +325,8 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
     virtual_geometry: the ``virtual-geometry.h5`` of the virtual views the pairs name (VA);
     refiner: a :class:`~hloc_rendernet.pose_refinement.PoseRefiner` (PR).
     The matches must have been made from ``features`` (their provenance records, :func:`check_inputs`); the results
-    and logs carry a record (:func:`record`): existing ones of another record are refused unless overwrite.
+    and logs carry a record (:func:`record`): existing ones of the same record are reused, of another record
+    refused unless overwrite.
     points3d: the database points file of the real views (:mod:`db_points`; default: beside ``features``); the
     real views the pairs retrieve are added to it first where missing or stale, each view's 3D read once.
     """
@@ -338,7 +339,10 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
     check_inputs(retrieval, features, matches)
     logs_path = Path(f"{results}_logs.json")
     rec = record(getattr(dataset, "root", dataset_dir), retrieval, features, matches, conf, virtual_geometry, refiner)
-    provenance.prepare_all([Path(results), logs_path], rec, overwrite, "results file")  # recomputed: it is cheap
+    if provenance.prepare_all([Path(results), logs_path], rec, overwrite, "results file") == "reuse":
+        # Why not recompute: at InLoc's scale one row's PnP is 10-40 minutes, and a rerun lists finished rows
+        logger.info("Reusing %s and its logs (same conf and inputs; pass overwrite to localize again).", results)
+        return Path(results)
     if dataset is None:
         from .datasets.inloc import InLocDataset
         dataset = InLocDataset(dataset_dir)

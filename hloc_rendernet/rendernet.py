@@ -34,7 +34,8 @@ Design choices (documented here because the paper leaves them open):
   L is in the space of F_p (raw or normalised teacher maps: whatever the caller projects and trains against).
 - **Residual G** (``residual_global: True``, off by default): ``G = normalize(global_prior + fc_res(GeM))``
   with ``fc_res`` zero-initialised, where ``global_prior`` (B, m) is an input (e.g. the global teacher applied
-  to F_p). The DESIGN notes that pooled projected features alone retrieve worse, hence off by default.
+  to F_p). Pooled projected features alone retrieve worse (docs/design.md, "The RenderNet model"), hence off
+  by default.
 - **Global head.** With ``global_head_dim: k`` the 1/32 features are reduced to k channels (1 x 1 conv),
   L2-normalised per cell, GeM-pooled (p = ``gem_p``, learnable with ``gem_learnable``) and L2-normalised before
   the FC k -> m, the shape of a GeM teacher with PCA whitening (``GlobalModel('gem')`` over XFeat: k = 64), whose

@@ -16,7 +16,7 @@ Names
     ``virtual/{FLOOR}/{SCAN}/{BUILDING}_virtual_{SCAN}_{direction}_{yaw}.jpg``, e.g.
     ``virtual/DUC1/024/DUC_virtual_024_front_150.jpg`` (yaw in degrees relative to the scan's yaw 0, as in
     the cutout names); ``_{yaw}_{pitch}`` when the pitch is not 0. The ``virtual/`` prefix lets them live in
-    the same features.h5 / global-feats.h5 as the real views (DESIGN.md).
+    the same features.h5 / global-feats.h5 as the real views (docs/design.md, "The hloc contract").
 
 A view is a dict ``{name, camera, cam_from_world (4 x 4), floor, scan}`` plus, when sampled here,
 ``direction``, ``yaw``, ``pitch``, ``distance`` and ``center`` (3,).

@@ -5,7 +5,7 @@ group (no torch import: a fraction of a second per run). ``HLOC_RENDERNET_KILL_T
 instead, N times each: extract_features and match_features on the tiny preset, build_virtual_db on the level
 cutouts of its DUC1 (the shared ``env`` fixture); after every kill each file is absent or opens with complete
 groups, and the rerun after the last kill gives the uninterrupted run's content (every dataset and attribute).
-The issue's test is N=20 (60 kills; README, "Reusing output folders"); it takes minutes, mostly interpreter and
+The issue's test is N=20 (60 kills; docs/design.md, "Output folders"); it takes minutes, mostly interpreter and
 torch start-up of the killed processes.
 """
 

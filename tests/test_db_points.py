@@ -1,15 +1,17 @@
 """The database points file (db_points) and the batched inlier test of the per-view PnP, on the tiny preset."""
 
+import json
 import logging
 import shutil
 from collections import Counter
+from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hloc_rendernet import db_points, geometry, io, localize, match_features
+from hloc_rendernet import db_points, geometry, io, localize, match_features, provenance
 from hloc_rendernet.io import FormatError
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -132,6 +134,37 @@ def test_localization_is_identical_with_and_without_the_points_file(env, feats, 
     localize.main(None, pairs, feats, matches, tmp_path / "again.txt", conf=conf, dataset=counting)
     assert counting.reads == Counter(db)  # the second run reads no map
     assert (tmp_path / "again.txt").read_bytes() == results.read_bytes()
+
+
+def test_a_finished_results_file_is_reused_and_another_conf_refused(env, feats, tmp_path, caplog):
+    """localize reuses results and logs of the same record (a rerun listing finished rows costs nothing), refuses
+    another conf's without overwrite and recomputes with it; a view RANSAC sized for a higher inlier ratio
+    (per_view_min_inlier_ratio) gives the same pose where the right views' ratios are far above it."""
+    query, db = env["query"], env["db"]
+    pairs = tmp_path / "pairs.txt"
+    io.write_pairs(pairs, [(query, r) for r in db])
+    matches = match_features.main(match_features.confs["NN-mutual"], pairs, feats, matches=tmp_path / "m.h5")
+    conf = {**localize.confs["inloc"], "hypotheses": "per_view", "skip_matches": 0}
+    results = tmp_path / "results.txt"
+    localize.main(None, pairs, feats, matches, results, conf=conf, dataset=env["dataset"])
+    logs = Path(f"{results}_logs.json")
+    stamps = (results.stat().st_mtime_ns, logs.stat().st_mtime_ns)
+    log = logging.getLogger("hloc_rendernet")  # propagate is off: hand caplog's handler to it
+    log.addHandler(caplog.handler)
+    try:
+        localize.main(None, pairs, feats, matches, results, conf=conf, dataset=env["dataset"])
+    finally:
+        log.removeHandler(caplog.handler)
+    assert "Reusing" in caplog.text and (results.stat().st_mtime_ns, logs.stat().st_mtime_ns) == stamps
+    capped = {**conf, "per_view_min_inlier_ratio": 0.3}
+    with pytest.raises(provenance.ProvenanceError, match="per_view_min_inlier_ratio"):
+        localize.main(None, pairs, feats, matches, results, conf=capped, dataset=env["dataset"])
+    assert results.stat().st_mtime_ns == stamps[0]  # the refusal destroyed nothing
+    localize.main(None, pairs, feats, matches, results, conf=capped, dataset=env["dataset"], overwrite=True)
+    assert json.loads(logs.read_text())["conf"]["per_view_min_inlier_ratio"] == 0.3
+    again = localize.main(None, pairs, feats, matches, tmp_path / "uncapped.txt", conf=conf, dataset=env["dataset"])
+    np.testing.assert_allclose(np.stack(list(io.read_poses(results).values())),
+                               np.stack(list(io.read_poses(again).values())), atol=1e-9)
 
 
 def test_batched_reprojection_inliers_equal_the_per_pose_test():

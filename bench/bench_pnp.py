@@ -5,8 +5,8 @@ pairs and virtual geometry it used), every ``--every``-th query is localized aga
 (the order rotating from query to query, so that load drifts hit every variant alike), with the row's own conf
 updated by the variant. PR is not run: this is the coarse PnP (for a PR row, its coarse pose). Printed per
 variant: median and total seconds per query (``localize_query``: 2D-3D + PnP), the ratio to the first variant,
-the queries whose pose equals the first variant's (1e-6 in every matrix entry), and the recall at InLoc's
-thresholds over the queries run, where the dataset has ground truth.
+the queries whose pose equals the first variant's (1e-6 in every matrix entry), and the recall per floor at
+InLoc's thresholds over the queries run, where the dataset has ground truth.
 
     python -m bench.bench_pnp --outputs OUT --row "Baseline (per-view hypotheses)" \\
         --variants '{"per_view_min_inlier_ratio": null}' '{"per_view_min_inlier_ratio": 0.2}' [--every 4] [--json F]
@@ -63,7 +63,7 @@ def table(res: dict, gt: dict | None) -> str:
     first = res["variants"][0]
     base = np.median(list(first["seconds"].values()))
     lines = ["| variant | s / query (median) | total s | x first | same pose as first | localized | "
-             "recall at InLoc's thresholds |", "|---|---|---|---|---|---|---|"]
+             "recall at InLoc's thresholds, per floor |", "|---|---|---|---|---|---|---|"]
     for v in res["variants"]:
         secs = np.array(list(v["seconds"].values()))
         same = sum(q in v["poses"] and q in first["poses"] and np.allclose(v["poses"][q], first["poses"][q],
@@ -72,8 +72,9 @@ def table(res: dict, gt: dict | None) -> str:
         recall = "-"
         if gt is not None:  # over the queries run only: evaluate's rule on their ground truth
             run_gt = {Path(q).name: gt[Path(q).name] for q in res["queries"] if Path(q).name in gt}
-            scores = evaluate.evaluate(v["poses"], run_gt, "inloc")["all"]["recall"]
-            recall = " / ".join(f"{r:.1f}" for r in scores)
+            scores = evaluate.evaluate(v["poses"], run_gt, "inloc")
+            recall = ", ".join(f"{group} " + "/".join(f"{r:.1f}" for r in scores[group]["recall"])
+                               for group in evaluate.ordered_groups([scores]))
         lines.append(f"| `{json.dumps(v['variant'])}` | {np.median(secs):.2f} | {secs.sum():.1f} | "
                      f"{np.median(secs) / base:.2f} | {same} / {len(res['queries'])} | "
                      f"{sum(v['success'].values())} | {recall} |")

@@ -135,9 +135,10 @@ was run on it; where a value departs from InLoc's, the reason is given.
   corridors with the same furniture, posters and wall finishes in many rooms. ``rooms_per_floor`` 20 (DUC1's
   large rooms) and 50 (DUC2's small ones) along one corridor; ``texture_repeat_prob`` 0.9 on DUC1, 0.45 on
   DUC2 (0.6 for the training sequences, 0.35 in the other presets): most materials and posters recur in other
-  rooms. Tuned with the Baseline and the oracle row only (docs/inloc.md): at 0.6 on both floors, seed 0 gave
-  DUC1 a real-only recall@40 of 83% (its large rooms were still told apart) and DUC2, whose 50 small rooms
-  are alike by their size alone, a Baseline of 10% at (1 m, 10 deg).
+  rooms. Tuned with the Baseline and the oracle row only, on seed 0 (docs/inloc.md): at 0.6 on both floors,
+  DUC1 had a real-only recall@40 of 83% (its large rooms were still told apart by their materials) and DUC2,
+  whose 50 small rooms are alike by their size already, a Baseline of 10% at (1 m, 10 deg); at 0.9 / 0.45,
+  recall@40 is 70% / 57%, the Baseline 33% / 18% at (1 m, 10 deg), and oracle retrieval 30 points above it.
 - What real scans have. InLoc's cutouts come from a terrestrial laser scanner; each scan was registered to the
   building by GICP (``P_after_GICP``), which leaves an error of a few centimetres and tenths of a degree:
   ``registration_error`` (0.03 m, 0.3 degrees) per axis. Laser returns are noisy (``depth_noise`` 5 mm + 0.2%) and

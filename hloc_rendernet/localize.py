@@ -56,7 +56,7 @@ confs = {
         "refine_iterations": 3,  # per_view: re-select the pooled inliers and refine, at most this many times
         # per_view: the inlier ratio a view's own RANSAC is sized for (COLMAP caps its trials at what this ratio
         # needs for the RANSAC confidence: 4,300 at 0.2); None: the pooled RANSAC's (pycolmap's 0.1: 10,000).
-        # 0.2 chosen on the demo seeds 0-2 (docs/design.md): the same tables, 1.4-1.8 x less PnP time
+        # 0.2 chosen on the demo seeds 0-2 (docs/design.md): the same tables, 0.63-0.65 x the PnP time (docs/cost.md)
         "per_view_min_inlier_ratio": 0.2,
     },
 }

@@ -29,7 +29,8 @@ from .bench_va import row_logs
 
 
 def run(outputs: Path, row: str, variants: list[dict], every: int = 1, dataset_dir: Path | None = None) -> dict:
-    """{"queries": [...], "variants": [{"variant", "seconds" (per query), "poses", "success"}]} of the row's PnP."""
+    """{"dataset", "queries": [...], "variants": [{"variant", "seconds" (per query), "poses", "success"}]} of the
+    row's PnP (dataset_dir: default OUT/dataset)."""
     logs_path = row_logs(outputs, row)
     if logs_path is None:
         raise FileNotFoundError(f"no results logs of row {row!r} in {outputs} (InLoc_*_<row>.txt_logs.json)")
@@ -37,7 +38,8 @@ def run(outputs: Path, row: str, variants: list[dict], every: int = 1, dataset_d
     missing = [k for k in ("features", "matches", "retrieval", "conf") if k not in logs]
     if missing:
         raise FormatError(f"results logs {logs_path} lack {missing}: not written by our localize")
-    dataset = InLocDataset(dataset_dir or Path(outputs) / "dataset", cache_dir=outputs)
+    dataset_dir = Path(dataset_dir) if dataset_dir is not None else Path(outputs) / "dataset"
+    dataset = InLocDataset(dataset_dir, cache_dir=outputs)
     pairs = parse_retrieval(Path(logs["retrieval"]))
     queries = sorted(pairs)[::every]
     geometry = logs.get("virtual_geometry")
@@ -56,7 +58,7 @@ def run(outputs: Path, row: str, variants: list[dict], every: int = 1, dataset_d
                 if log["success"]:
                     out[j]["poses"][query] = log["cam_from_world"]
     db3d.close()
-    return {"row": row, "logs": str(logs_path), "queries": queries, "variants": out}
+    return {"row": row, "logs": str(logs_path), "dataset": str(dataset_dir), "queries": queries, "variants": out}
 
 
 def table(res: dict, gt: dict | None) -> str:
@@ -94,7 +96,7 @@ def main(outputs: Path, row: str, variants: list[dict], every: int = 1, dataset_
                                      {"outputs": str(Path(outputs).resolve())})
         provenance.prepare(Path(json_path), rec, overwrite=True, what="bench_pnp report")
     res = run(outputs, row, variants, every, dataset_dir)
-    gt_path = Path(dataset_dir or Path(outputs) / "dataset") / "query_poses.txt"
+    gt_path = Path(res["dataset"]) / "query_poses.txt"
     gt = {Path(k).name: v for k, v in read_poses(gt_path).items()} if gt_path.exists() else None
     text = table(res, gt)
     logger.info("PnP of row %r under %d variants on %d queries (every %d-th).", row, len(variants),

@@ -34,7 +34,7 @@ train:
   checkpoint_every: 50
   device: auto
   amp: true
-cache: {max_frames: 128}
+cache: {max_frames: 320}  # the demo database's 288 cutouts all stay cached in fine-tuning (resume-free: same steps)
 finetune:
   dataset_dir: null
   global_model_path: null

@@ -19,6 +19,34 @@ TINY_SEED = 3
 TINY_SETTINGS = SETTINGS["tiny"]
 
 
+def pytest_addoption(parser):
+    parser.addoption("--slow", action="store_true",
+                     help="also run the end-to-end checks marked slow (about three minutes more; CI runs them)")
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: an end-to-end check of several steps (seconds to a minute each): "
+                                       "run with --slow, as CI does")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Without --slow the tests marked slow are deselected (a named one too), and the summary says so."""
+    if config.getoption("--slow"):
+        return
+    slow = [item for item in items if item.get_closest_marker("slow")]
+    if slow:
+        config.hook.pytest_deselected(items=slow)
+        items[:] = [item for item in items if not item.get_closest_marker("slow")]
+        config._slow_deselected = len(slow)
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    n = getattr(config, "_slow_deselected", 0)
+    if n:
+        terminalreporter.write_line(f"{n} end-to-end tests marked slow were not run: add --slow to run them "
+                                    f"(CI does).")
+
+
 class TruePoses(InLocDataset):
     """The tiny dataset with the generator's exact cutout cameras and poses, every cutout posed: recovering them
     from XYZcut (what InLocDataset does; tested in test_datasets and test_pipeline) takes minutes for the 144
@@ -44,9 +72,10 @@ def copy_outputs(src: Path, dst: Path, pattern: str = "*") -> Path:
     return dst
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session", autouse=True)
 def one_torch_thread():
-    """One torch thread: steadier and faster than two on a shared 2-core machine for small inputs."""
+    """One torch thread for the whole suite: on small inputs two are no faster, and with the other core busy
+    (another job, a subprocess of a test) two threads wait on each other: one test took 14 x longer."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

@@ -46,6 +46,7 @@ def ablation(tmp_path_factory, tiny):
     return {"out": out, "ds": ds_dir, "dataset": dataset, "ckpt": ckpt, "virtual_conf": few}
 
 
+@pytest.mark.slow
 def test_table_has_the_three_configurations_with_positive_times(ablation, tmp_path):
     res = BL.main(ablation["out"], ablation["ds"], num_queries=1, checkpoint=ablation["ckpt"],
                   json_path=tmp_path / "bench.json", dataset=ablation["dataset"])
@@ -58,6 +59,7 @@ def test_table_has_the_three_configurations_with_positive_times(ablation, tmp_pa
     assert res["meta"]["localization"]["VA + PR"]["hypotheses"] == pipeline.VA_LOCALIZATION["hypotheses"]
 
 
+@pytest.mark.slow
 def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ablation, tmp_path):
     kwargs = dict(seeds=(0, 1), rows=("Baseline", PV_ROW, BL.PR_ROW), json_path=tmp_path / "noise.json",
                   dataset=ablation["dataset"], checkpoints={"finetune": ablation["ckpt"]},
@@ -97,12 +99,14 @@ def test_ransac_noise_localizes_each_row_once_per_seed_and_reuses_the_results(ab
     assert (noise_dir / "baseline-seed1.txt").stat().st_mtime_ns == stamp
 
 
+@pytest.mark.slow
 def test_ransac_noise_refuses_a_row_without_its_virtual_database(ablation):
     with pytest.raises(FileNotFoundError, match="no virtual database"):
         BN.main(ablation["out"], ablation["ds"], seeds=(0,), rows=("VA (RenderNet w/o local)",),
                 dataset=ablation["dataset"], checkpoints={"finetune": ablation["ckpt"]})
 
 
+@pytest.mark.slow
 def test_ransac_noise_refuses_a_missing_checkpoint_before_localizing(ablation, tmp_path):
     with pytest.raises(FileNotFoundError, match="checkpoints not found"):
         BN.main(ablation["out"], ablation["ds"], seeds=(5,), rows=(BL.PR_ROW,), dataset=ablation["dataset"],

@@ -9,7 +9,7 @@ from hloc_rendernet import provenance
 
 from conftest import copy_outputs
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
+pytestmark = [pytest.mark.usefixtures("one_torch_thread"), pytest.mark.slow]
 
 
 def test_variants_of_a_row_are_timed_compared_and_scored(tiny, tiny_baseline_of, tmp_path):

@@ -138,6 +138,7 @@ def _window(timing) -> tuple[float, float]:
     return first / 2, duration
 
 
+@pytest.mark.slow
 def test_kill_atomic_writer(tmp_path):
     ref, path = tmp_path / "ref.h5", tmp_path / "killed.h5"
     timing = _timed(["-c", WRITER, str(ref)], watch=tmp_path / "ref.h5.partial")
@@ -156,7 +157,6 @@ from pathlib import Path
 from hloc_rendernet import build_virtual_db as B
 from hloc_rendernet.datasets import synthetic as S
 from hloc_rendernet.datasets.inloc import InLocDataset, parse_cutout_name
-torch.set_num_threads(1)
 class TruePoses(InLocDataset):  # the generator's exact cutout poses (as tests/test_build_virtual_db.py)
     def cutout_pose(self, name):
         p = parse_cutout_name(name)

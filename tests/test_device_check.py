@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from bench import device_check as DC
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -19,6 +21,7 @@ def _number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
+@pytest.mark.slow
 def test_dry_run_writes_every_section_with_numbers(tmp_path, tiny):
     out = tmp_path / "x.json"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHON": sys.executable}

@@ -129,6 +129,7 @@ def test_estimate_pose_recovers_truth():
     assert estimate_pose(uv[:3], pts[:3], camera, confs["inloc"]) is None
 
 
+@pytest.mark.slow
 def test_per_view_hypotheses_find_a_pose_the_pooled_ransac_misses():
     """One view's 60 correct matches among 30 views of wrong ones (0.4% inliers in the pool): the pooled RANSAC's
     10,000 samples miss them; a RANSAC in that view finds the pose, which the pooled correspondences then

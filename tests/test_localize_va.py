@@ -172,6 +172,7 @@ def test_query_without_matches_in_either_stage_is_logged_as_failed(env, va, tmp_
     assert "refinement" not in logs["loc"][query] and io.read_poses(results) == {}
 
 
+@pytest.mark.slow
 def test_ablation_writes_every_row(tiny, tiny_baseline_of, tmp_path, monkeypatch):
     """All rows of the paper's Table II, by name, in the table and eval.json (untrained networks, few views)."""
     # the session's baseline folder (its features, global descriptors and fitted model; the Baseline row is

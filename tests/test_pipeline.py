@@ -43,6 +43,7 @@ def test_pipeline_writes_hloc_files_and_eval(baseline, tiny):
     assert res["all"]["num_queries"] == len(dataset.query_names())
 
 
+@pytest.mark.slow
 def test_query_at_a_cutout_pose_is_localized(tiny, tmp_path):
     """A database cutout used as a query comes out at its own pose (5 cm, 1 deg)."""
     src = InLocDataset(tiny)

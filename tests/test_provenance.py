@@ -81,6 +81,7 @@ def test_case1_changed_option_refused_downstream(small, tmp_path):
     localize.check_inputs(pairs, other, matches)
 
 
+@pytest.mark.slow
 def test_case3_other_dataset_refused(small, tiny_dataset_of, tmp_path):
     """Obs. 3: an outputs folder of another dataset: the features' record names the dataset root."""
     other_root = tiny_dataset_of(1)
@@ -168,6 +169,7 @@ def test_pose_cache_carries_a_record_and_refuses_a_users_file(small, tmp_path):
     assert inloc_mod._PoseCache(path, small["root"]).entries == {}
 
 
+@pytest.mark.slow
 def test_train_run_folder_of_another_conf_refused_unless_overwrite(tiny_dataset_of, tmp_path, one_torch_thread):
     """A training run resumed (or started over) with another conf is refused in one line naming the folder and the
     key; overwrite starts it over; a folder with checkpoints and no record of ours is never touched."""

@@ -20,7 +20,7 @@ from pipelines import inloc
 from pipelines import rendernet as rn_pipeline
 from test_build_virtual_db import TEACHERS
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
+pytestmark = [pytest.mark.usefixtures("one_torch_thread"), pytest.mark.slow]
 KW = {"backend": "own", "num_retrieved": 5}
 VA = "VA (RenderNet)"
 FEW_VIEWS = {"directions": ["front"], "yaws": [0, 120, 240], "floors": {}}

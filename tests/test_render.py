@@ -17,7 +17,6 @@ from hloc_rendernet.geometry import make_camera, pose_matrix, project, look_at_r
 from hloc_rendernet.render import (SourceView, default_conf, feature_grid_size, merge_keypoints, render,
                                    render_batch, select_sources)
 
-torch.set_num_threads(2)
 
 
 # --------------------------------------------------------------------------------------

@@ -11,7 +11,6 @@ from hloc_rendernet import extract_features, extract_global, match_features, pai
 from hloc_rendernet.io import FormatError, names_to_pair, parse_pairs, read_global, read_matches, write_pairs
 from hloc_rendernet.teachers.xfeat import XFeat
 
-torch.set_num_threads(2)
 
 DB = ["astronaut", "coffee", "chelsea", "rocket", "camera", "immunohistochemistry", "brick", "coins", "clock",
       "hubble_deep_field", "retina", "page"]

@@ -169,6 +169,7 @@ def test_render_view_api():
     assert np.all(S.build_floor("tiny", 0, "DUC1").hi[:, 0] < 90.0)
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_and_noop(tiny, tmp_path):
     """Every file (JPEGs, .mat with their header, PNGs, text) is byte-identical."""
     again = S.main(tmp_path / "again", "tiny", seed=TINY_SEED, workers=1)  # thread count changes nothing
@@ -178,6 +179,7 @@ def test_same_seed_same_bytes_and_noop(tiny, tmp_path):
     assert (tiny / S.MARKER).stat().st_mtime_ns == mtime
 
 
+@pytest.mark.slow
 def test_refuses_foreign_dirs_and_overwrite_keeps_user_files(tiny, tmp_path):
     with pytest.raises(FileExistsError):
         S.main(tiny, "tiny", seed=1)  # a complete dataset of another seed

@@ -91,6 +91,7 @@ def test_missing_returns_noise_and_exposure(scanned, tiny):
     assert cam["width"] == synthetic.PRESETS["tiny"]["cutout_size"][0]
 
 
+@pytest.mark.slow
 def test_killed_generation_resumes_to_the_same_bytes(tmp_path, tiny, monkeypatch):
     fresh = tiny
     out = tmp_path / "dataset"

@@ -12,7 +12,6 @@ from hloc_rendernet.teachers.global_descriptors import GeM, GlobalModel, gem, km
 from hloc_rendernet.teachers.matchers import LighterGlue, NearestNeighbor
 from hloc_rendernet.teachers.xfeat import XFeat, network_size, sample_dense_descriptors
 
-torch.set_num_threads(2)
 
 # maps pixels (hloc convention) of the source crop to the warped copy
 HOMOGRAPHY = np.array([[0.92, 0.06, 14.0], [-0.05, 0.95, 9.0], [1.2e-4, -6e-5, 1.0]])

@@ -112,6 +112,7 @@ def test_keypoint_contrastive_ranks_the_own_teacher_descriptor_and_ignores_paddi
     assert T.keypoint_contrastive(padded, target, valid, 0.05) == pytest.approx(float(own))
 
 
+@pytest.mark.slow
 def test_checkpoint_and_exact_resume(dataset, tmp_path):
     # Uninterrupted: 2 epochs x 1 step = 2 steps.
     full = T.main(_conf(dataset), tmp_path / "full")

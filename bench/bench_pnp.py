@@ -89,7 +89,8 @@ def main(outputs: Path, row: str, variants: list[dict], every: int = 1, dataset_
         raise ValueError("give at least one variant (a JSON dict of localize conf keys)")
     unknown = sorted({k for v in variants for k in v} - set(localize.confs["inloc"]))
     if unknown:
-        raise ValueError(f"unknown localize conf keys {unknown} in --variants (known: {sorted(localize.confs['inloc'])})")
+        known = sorted(localize.confs["inloc"])
+        raise ValueError(f"unknown localize conf keys {unknown} in --variants (known: {known})")
     rec = None
     if json_path is not None:
         rec = provenance.make_record("bench_pnp", {"row": row, "variants": variants, "every": every},

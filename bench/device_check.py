@@ -11,7 +11,8 @@ from pytest's JUnit XML. ``build`` runs ``python -m hloc_rendernet.build_virtual
 files of ``--workdir`` (copies of the database's, see device_check.sh) with ``--max_views``: wall time, peak RSS,
 the report's seconds per view, and the extrapolation to InLoc's 5,556 views against the paper-scale target
 (10 minutes on one GPU); stopped 20 s before the section's limit, it reports the views written by then
-(``partial``, seconds per view = wall / views: an upper bound). ``assemble`` folds the sections' ``NAME.meta`` and ``NAME.json`` into the output.
+(``partial``, seconds per view = wall / views: an upper bound). ``assemble`` folds the sections' ``NAME.meta`` and
+``NAME.json`` into the output.
 """
 
 from __future__ import annotations
@@ -61,7 +62,8 @@ def environment(threads: int | None = None) -> dict:
         p = torch.cuda.get_device_properties(0)
         env.update(device=p.name, capability=f"{p.major}.{p.minor}", memory_gb=p.total_memory / 2**30,
                    multiprocessors=p.multi_processor_count, bf16=torch.cuda.is_bf16_supported())
-        smi = _run(["nvidia-smi", "--query-gpu=name,driver_version,memory.total,power.limit,clocks.max.sm,mig.mode.current",
+        query = "name,driver_version,memory.total,power.limit,clocks.max.sm,mig.mode.current"
+        smi = _run(["nvidia-smi", f"--query-gpu={query}",
                     "--format=csv,noheader"])
         env["nvidia_smi"] = smi
     else:
@@ -138,7 +140,8 @@ def build(dataset: Path, workdir: Path, checkpoint: Path, views: int, inloc_view
         (out / "inloc-cutout-poses.json").write_bytes((workdir / "inloc-cutout-poses.json").read_bytes())
     cmd = [sys.executable, "-m", "hloc_rendernet.build_virtual_db", "--dataset", str(dataset),
            "--features", str(workdir / FEATURES), "--global_features", str(workdir / GLOBAL),
-           "--checkpoint", str(checkpoint), "--outputs", str(out), "--virtual_conf", str(workdir / "virtual_views.yaml"),
+           "--checkpoint", str(checkpoint), "--outputs", str(out),
+           "--virtual_conf", str(workdir / "virtual_views.yaml"),
            "--no_validate", "--max_views", str(views)]
     print("+", " ".join(cmd), flush=True)
     # stop the build before the section's limit (device_check.sh exports it) and report the views it wrote

@@ -25,8 +25,9 @@ projected keypoints (:func:`render.render`), run RenderNet_G / RenderNet_L, and 
   (``global_target: whitened``, or inferred from the dimension: the default, since the global teacher's output
   is whitened) it is written as it is, after checking that the checkpoint was trained against the same
   fitted model (its teachers' ``global_fitted_on`` tag against the model's ``fitted_on``; a GeM-shaped FC is
-  swapped for the database's whitening, anything else raises, see :func:`match_global_space`). The fitted model is the ``<global-feats stem>-model.npz`` that
-  ``extract_global`` saves beside the file (``global_model`` to override).
+  swapped for the database's whitening, anything else raises, see :func:`match_global_space`). The fitted model
+  is the ``<global-feats stem>-model.npz`` that ``extract_global`` saves beside the file (``global_model`` to
+  override).
 - ``OUT/virtual-geometry.h5``: per virtual name, ``points3d`` (N, 3) float32 world point of each keypoint,
   ``camera`` (params, float64; attrs ``model``, ``width``, ``height``), ``cam_from_world`` (4, 4) float64,
   ``sources`` (names of the source views, utf-8 strings), ``source_index`` (N,) int32 index into
@@ -729,7 +730,8 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
             M = len(out["keypoints"])
             if M < conf["min_keypoints"]:
                 few.append(name)
-                logger.warning("Virtual view %s: %d projected keypoints (< %d): skipped.", name, M, conf["min_keypoints"])
+                logger.warning("Virtual view %s: %d projected keypoints (< %d): skipped.", name, M,
+                               conf["min_keypoints"])
                 continue
             desc, glob, dense = describer(out, camera)
             kp = out["keypoints"].cpu().numpy().astype(np.float32)

@@ -394,7 +394,8 @@ def fit_global(conf, image_dir: Path, db_list, local_features: Path | None = Non
         _check_local_conf(Path(local_features), db_names[0], image_dir, local_conf)
     inputs = extract_global._inputs(conf, Path(image_dir), export_dir, db_names, local_features)
     model_path.parent.mkdir(parents=True, exist_ok=True)
-    record = extract_global.model_record(conf, Path(image_dir), db_names, Path(local_features) if from_features else None)
+    record = extract_global.model_record(conf, Path(image_dir), db_names,
+                                         Path(local_features) if from_features else None)
     _, _, refitted = extract_global.load_or_fit(conf, model_path, inputs, overwrite, extract_global.names_tag(db_names),
                                                 record)
     return hloc_global_conf(conf, local_conf, model_path, from_features), model_path, refitted

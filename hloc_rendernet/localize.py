@@ -388,7 +388,8 @@ if __name__ == "__main__":
     parser.add_argument("--matches", type=Path, required=True)
     parser.add_argument("--results", type=Path, required=True)
     parser.add_argument("--skip_matches", type=int)
-    parser.add_argument("--virtual_geometry", type=Path, help="virtual-geometry.h5 of the virtual views in the pairs (VA)")
+    parser.add_argument("--virtual_geometry", type=Path,
+                        help="virtual-geometry.h5 of the virtual views in the pairs (VA)")
     parser.add_argument("--points3d", type=Path, help="database points file (default: points3d-<features stem>.h5 "
                         "beside the features, built where missing)")
     parser.add_argument("--refine_checkpoint", type=Path, help="RenderNet checkpoint: refine the poses (PR)")

@@ -598,7 +598,8 @@ def render_batch(target_cameras: Sequence[dict], target_poses, sources: Sequence
             zb.scatter_reduce_(0, idx, z, reduce="amin", include_self=True)
             big = None
             if R_max > 0:  # target pixels per source pixel -> splat radius of the coarse depth
-                mag = z_src.index_select(0, sel) / z * (_focal(Ks[b]) / _focal(_tensor(camera_matrix(s.camera), device=device)))
+                focal_src = _focal(_tensor(camera_matrix(s.camera), device=device))
+                mag = z_src.index_select(0, sel) / z * (_focal(Ks[b]) / focal_src)
                 rad = torch.ceil((mag - 1.1) / 2).clamp_(0, R_max)
                 # only the points with a radius > 0 take part in the dilation passes: keep just those
                 bsel = torch.nonzero(rad > 0).squeeze(1)
@@ -672,9 +673,11 @@ def render_batch(target_cameras: Sequence[dict], target_poses, sources: Sequence
             ok = torch.isfinite(p3).all(-1) & visible(uv, z, b)
             ok &= (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < H - 0.5)
             sel = torch.nonzero(ok).squeeze(1)
-            kp_l.append(uv.index_select(0, sel)); p3_l.append(p3.index_select(0, sel))
+            kp_l.append(uv.index_select(0, sel))
+            p3_l.append(p3.index_select(0, sel))
             sc_l.append(s.scores.index_select(0, sel).float())
-            src_l.append(torch.full_like(sel, j)); ski_l.append(sel)
+            src_l.append(torch.full_like(sel, j))
+            ski_l.append(sel)
             de_l.append(sdesc.index_select(0, sel))
         if kp_l:
             kp, p3, sc = torch.cat(kp_l), torch.cat(p3_l), torch.cat(sc_l)

@@ -530,15 +530,15 @@ def render_image_loss(pred: dict, batch: dict, conf: dict, teacher=None) -> dict
     conf: the ``loss`` section.
     """
     conf = {**default_conf["loss"], **(conf or {})}
-    S, I = pred["image"].float(), batch["target_image"].float()
-    if S.shape != I.shape:
-        raise ValueError(f"synthesised image {tuple(S.shape)} and target image {tuple(I.shape)} differ")
+    S, target = pred["image"].float(), batch["target_image"].float()
+    if S.shape != target.shape:
+        raise ValueError(f"synthesised image {tuple(S.shape)} and target image {tuple(target.shape)} differ")
     Ip, Vm = batch["image"].float(), batch["image_mask"].float()
     nv = (Vm.sum() * 3).clamp(min=1.0)
-    err = (S - I).abs()
+    err = (S - target).abs()
     out = {"image": err.mean(), "image_valid": (err * Vm).sum() / nv}
     with torch.no_grad():
-        ip_err = (Ip - I).abs()
+        ip_err = (Ip - target).abs()
         out.update(ip_image=ip_err.mean(), ip_image_valid=(ip_err * Vm).sum() / nv)
     total = float(conf["image_weight"]) * out["image"]
     fw = float(conf["feature_weight"])
@@ -627,7 +627,9 @@ def _scannet_frames(conf: dict):
         if d["max_frames_per_scene"]:
             ids = ids[: int(d["max_frames_per_scene"])]
         for o, i in enumerate(ids):
-            views.append(scene.view(i)); groups.append(g); orders.append(o)
+            views.append(scene.view(i))
+            groups.append(g)
+            orders.append(o)
     groups, orders = np.asarray(groups), np.asarray(orders)
     if d["val_split"] == "scenes":
         names = [s.name for s in scenes]

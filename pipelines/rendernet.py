@@ -207,7 +207,8 @@ def va_pairs(files: dict, vdb: dict, row_dir: Path, retrieval: str = "joint", ov
                               db_list=files["db_names"] + vdb["virtual_names"], whiten=True, overwrite=overwrite)
     if retrieval == "joint":
         return pairs
-    return pairs_from_retrieval.augment(files["pairs"], pairs, pairs.with_name(pairs.name.replace("-va-", "-va-augment-")),
+    augmented = pairs.with_name(pairs.name.replace("-va-", "-va-augment-"))
+    return pairs_from_retrieval.augment(files["pairs"], pairs, augmented,
                                         overwrite=overwrite)
 
 

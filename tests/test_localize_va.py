@@ -207,7 +207,8 @@ def test_ablation_writes_every_row(tiny, tiny_baseline_of, tmp_path, monkeypatch
     assert json.loads(logs.read_text())["conf"]["hypotheses"] == "pooled"
     # augmented retrieval: each query's Baseline pairs first, in order, then only virtual views of the joint top 3
     vdir = pipeline.row_dir(out, "VA (RenderNet)")
-    real, joint = io.parse_retrieval(out / "pairs-query-vlad3.txt"), io.parse_retrieval(vdir / "pairs-query-va-vlad3.txt")
+    real = io.parse_retrieval(out / "pairs-query-vlad3.txt")
+    joint = io.parse_retrieval(vdir / "pairs-query-va-vlad3.txt")
     augmented = io.parse_retrieval(vdir / "pairs-query-va-augment-vlad3.txt")
     assert set(augmented) == set(real)
     for q, views in augmented.items():

@@ -127,7 +127,8 @@ def test_derived_entry_and_ancestors(tmp_path):
     with_a = provenance.with_derived(base, build_a)
     assert provenance.ancestors(with_a)[0] == "record:" + provenance.record_hash(base)
     assert provenance.ancestors(with_a)[-1] == "record:" + provenance.record_hash(with_a)
-    assert "record:" + provenance.record_hash(provenance.with_derived(base, build_b)) not in provenance.ancestors(with_a)
+    b_hash = provenance.record_hash(provenance.with_derived(base, build_b))
+    assert "record:" + b_hash not in provenance.ancestors(with_a)
     assert provenance.first_difference(build_a, build_b).startswith("inputs.checkpoint was sha256:a, now sha256:b")
 
 

@@ -153,8 +153,8 @@ def test_other_checkpoint_refused_then_rebuilt(va_run):
     assert provenance.read_record(va_run["out"] / "fig4.png")["step"] == "figures"
 
 
-@pytest.mark.parametrize("name", ["results", "ablation.md", "fig4.png", "virtual/rendernet-finetune/virtual-db-report.json",
-                                  "inloc-cutout-poses.json"])
+@pytest.mark.parametrize("name", ["results", "ablation.md", "fig4.png",
+                                  "virtual/rendernet-finetune/virtual-db-report.json", "inloc-cutout-poses.json"])
 def test_user_files_refused_and_left_byte_identical(va_run, level_ds, name, tmp_path):
     """Obs. 6: a user's file named like one of the pipeline's outputs is refused (one line naming it), even with
     overwrite, and left as it was."""

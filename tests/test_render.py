@@ -58,7 +58,8 @@ def cutout_source(scene, camera, scan, yaw, pitch=0, seed=0, **kw):
 def plane_source(camera, cam_from_world, plane_z, color, kps=(), scores=(), n=4, seed=0):
     """A view of the world plane z = plane_z (its xyz is exact), uniformly coloured."""
     W, H = camera["width"], camera["height"]
-    K = np.array([[camera["params"][0], 0, camera["params"][1]], [0, camera["params"][0], camera["params"][2]], [0, 0, 1]])
+    f, cx, cy = camera["params"][:3]
+    K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]])
     v, u = np.mgrid[:H, :W]
     rays = np.stack([u + 0.5, v + 0.5, np.ones_like(u)], -1) @ np.linalg.inv(K).T
     R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]

@@ -34,7 +34,8 @@ def test_augment_file_records_reuses_and_refuses(tmp_path):
     _write(joint, JOINT[:2])
     with pytest.raises(provenance.ProvenanceError):  # another joint ranking: refused without overwrite
         pairs_from_retrieval.augment(real, joint, out)
-    assert parse_pairs(pairs_from_retrieval.augment(real, joint, out, overwrite=True)) == REAL[:2] + [("q1", "virtual/x"), REAL[2]]
+    augmented = parse_pairs(pairs_from_retrieval.augment(real, joint, out, overwrite=True))
+    assert augmented == REAL[:2] + [("q1", "virtual/x"), REAL[2]]
     hand = tmp_path / "hand.txt"
     hand.write_text("q1 db/a\n")
     with pytest.raises(provenance.ProvenanceError):  # a file without our record is never replaced
@@ -57,7 +58,8 @@ def test_view_overlap_agrees_with_the_generators_on_cutouts(tiny):
         for i in range(len(scene.query_poses())):
             q = f"{synthetic.QUERY_DIR}/{floor}_IMG_{i + 1:04d}.JPG"
             points, n_total = synthetic.query_points(scene, i)
-            for r in sorted({r for (qq, r) in truth if qq == q}) + [synthetic.cutout_name(floor, scene.scans[0][0], 0, 30)]:
+            other = synthetic.cutout_name(floor, scene.scans[0][0], 0, 30)
+            for r in sorted({r for (qq, r) in truth if qq == q}) + [other]:
                 c = parse_cutout_name(r)
                 pose = synthetic.cutout_pose(scans[c.scan], c.yaw, c.pitch)
                 ours = synthetic.view_overlap(scene, points, n_total, synthetic.cutout_camera(knobs), pose,

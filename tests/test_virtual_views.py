@@ -156,7 +156,8 @@ def test_bad_json_files(tmp_path):
     with pytest.raises(FormatError, match=re.escape(f"{path}:3: not valid JSON")):
         V.poses_from_file(path)
     path.write_text('[{"name": "a.jpg", "camera": {"model": "SIMPLE_PINHOLE", "width": 160, "height": 120, '
-                    '"params": [100, 80, 60]}, "cam_from_world": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}]')
+                    '"params": [100, 80, 60]}, '
+                    '"cam_from_world": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}]')
     with pytest.raises(FormatError, match=re.escape(f"{path}: views[0] (a.jpg): cam_from_world must be a rigid")):
         V.poses_from_file(path)
     path.write_text('{"views": [{"name": "a.jpg", "qvec": [1, 0, 0, 0], "tvec": [0, 0, 0]}]}')

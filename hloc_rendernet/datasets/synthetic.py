@@ -1276,7 +1276,8 @@ def _build_scene(knobs: dict, seed: int, name: str, style: dict, n_rooms: int) -
                     m = 0.7
                     if ix1 - ix0 < w + 2 * m or iy1 - iy0 < d + 2 * m:
                         continue
-                    cx, cy = rng_furn.uniform(ix0 + m + w / 2, ix1 - m - w / 2), rng_furn.uniform(iy0 + m + d / 2, iy1 - m - d / 2)
+                    cx = rng_furn.uniform(ix0 + m + w / 2, ix1 - m - w / 2)
+                    cy = rng_furn.uniform(iy0 + m + d / 2, iy1 - m - d / 2)
                     fp = (cx - w / 2, cy - d / 2, cx + w / 2, cy + d / 2)
                     gap = 0.7
                 if any(_rect_gap(fp, q[0]) < max(gap, q[1]) for q in placed):
@@ -1377,7 +1378,8 @@ def _build_scene(knobs: dict, seed: int, name: str, style: dict, n_rooms: int) -
         w, d, h = rng_move.uniform(0.4, 0.9), rng_move.uniform(0.4, 0.9), rng_move.uniform(0.4, 1.2)
         if ix1 - ix0 < w + 1 or iy1 - iy0 < d + 1:
             continue
-        cx, cy = rng_move.uniform(ix0 + 0.5 + w / 2, ix1 - 0.5 - w / 2), rng_move.uniform(iy0 + 0.5 + d / 2, iy1 - 0.5 - d / 2)
+        cx = rng_move.uniform(ix0 + 0.5 + w / 2, ix1 - 0.5 - w / 2)
+        cy = rng_move.uniform(iy0 + 0.5 + d / 2, iy1 - 0.5 - d / 2)
         tex = FURNITURE_TEXTURES[int(rng_move.integers(len(FURNITURE_TEXTURES)))]
         m_new = M.add(tex, rng_move.uniform(*TEX_SCALE.get(tex, DEFAULT_TEX_SCALE)), _tint_for(rng_move, tex), True)
         added.append(((cx - w / 2, cy - d / 2, 0.0), (cx + w / 2, cy + d / 2, h), m_new))
@@ -1576,7 +1578,8 @@ def _visible_fraction(scene: Scene, points: np.ndarray, n_total: int, tol: float
     best = 0.0
     if len(points) == 0:
         return 0.0
-    max_el = np.radians(max(CUTOUT_PITCHES) + 0.5 * np.degrees(2 * np.arctan(0.75 * np.tan(np.radians(CUTOUT_HFOV / 2)))))
+    vfov_deg = np.degrees(2 * np.arctan(0.75 * np.tan(np.radians(CUTOUT_HFOV / 2))))
+    max_el = np.radians(max(CUTOUT_PITCHES) + 0.5 * vfov_deg)
     centre = points.mean(0)
     order = np.argsort([np.linalg.norm(T[:3, 3] - centre) for _, T in scene.scans], kind="stable")
     for i in order:
@@ -1597,7 +1600,8 @@ def _sample_query_poses(scene: Scene) -> list[np.ndarray]:
     rng = _rng(scene.seed, scene.name, "queries")
     coarse = _coarse_query_camera(knobs)
     scan_xy = np.array([T[:2, 3] for _, T in scene.scans])
-    areas = np.array([(r["interior"][2] - r["interior"][0]) * (r["interior"][3] - r["interior"][1]) for r in scene.rooms])
+    areas = np.array([(r["interior"][2] - r["interior"][0]) * (r["interior"][3] - r["interior"][1])
+                      for r in scene.rooms])
     req = {"depth": knobs["query_min_median_depth"], "tex": knobs["query_min_textured"],
            "vis": knobs["query_min_visible"], "dist": knobs["query_min_scan_dist"]}
     poses, tries = [], 0
@@ -1828,7 +1832,8 @@ def scan_measurement(rgb: np.ndarray, xyz_scan: np.ndarray, knobs: dict, seed: i
     else:
         out_rgb = rgb
     abs_std, rel_std = knobs["depth_noise"]
-    max_range, (dark_luma, dark_prob), p_random = knobs["scan_max_range"], knobs["missing_dark"], knobs["missing_random"]
+    max_range, (dark_luma, dark_prob) = knobs["scan_max_range"], knobs["missing_dark"]
+    p_random = knobs["missing_random"]
     if not (abs_std or rel_std or max_range or dark_prob or p_random):
         return out_rgb, xyz_scan
     rng = _rng(seed, floor, "scan-depth", scan_id, yaw, pitch)

@@ -701,7 +701,8 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     _check_existing(features, done & {v["name"] for v in views}, mode, local_teacher, global_source)
     todo = [v for v in views if v["name"] not in done]
     skipped_done = total - len(todo)
-    report = {"mode": mode, "total": total, "skipped_done": skipped_done}
+    report = {"mode": mode, "total": total, "skipped_done": skipped_done,
+              "render": render_conf}  # what the views were rendered with (figures.main draws I_p with it)
     if conf["validate"] and todo:
         if skipped_done:  # filter_valid's counts below are of these views only
             logger.info("Validating the %d views not built yet.", len(todo))

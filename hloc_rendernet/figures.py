@@ -53,7 +53,7 @@ default_conf = {
     "panel_height": 360,
     "max_outliers": 150,    # red lines drawn at most per pair (a deterministic subsample); inliers all drawn
     "device": "cpu",        # rendering of I_p
-    "render": {},           # render conf (render.default_conf's values otherwise)
+    "render": {},           # render conf over the one the virtual database was built with
     "whiten_reg": None,     # None: pairs_from_retrieval.main's default (set it to that of an older retrieval)
     "thresholds": evaluate.DEFAULT_THRESHOLDS,  # those the captions judge poses by (with ground truth)
 }
@@ -291,6 +291,10 @@ def main(dataset_dir: Path | None, vdb: Path, output: Path, queries: list[str] |
 
     provider = build_virtual_db.SourceProvider(dataset, features, build_virtual_db.default_conf,
                                                torch.device(conf["device"]))
+    # I_p as the views were built (their report records the render conf; older reports do not: the defaults)
+    report = vdb / build_virtual_db.REPORT_FILE
+    built = (json.loads(report.read_text()).get("render") or {}) if report.is_file() else {}
+    render_conf = {**built, **conf["render"]}
     W, H = conf["panel_width"], conf["panel_height"]
     fig_h, fig_w = figure_size(len(chosen), conf)
     canvas = np.full((fig_h, fig_w, 3), 0, np.uint8)
@@ -313,7 +317,7 @@ def main(dataset_dir: Path | None, vdb: Path, output: Path, queries: list[str] |
                 q_img = read_image(dataset.image_path(q))
                 v_name, r_name = r[rank_v], r[rank_r]
                 camera, T, sources = _geometry(geo, v_name)
-                v_img = render_projected_image(provider, camera, T, sources, conf["render"])
+                v_img = render_projected_image(provider, camera, T, sources, render_conf)
                 d_img = read_image(dataset.image_path(r_name))
                 panels = {}
                 for col, (name, img) in enumerate(((v_name, v_img), (q, q_img), (r_name, d_img))):

@@ -49,6 +49,12 @@ default_conf = {
     # opposite neighbours (left-right or up-down) that are both nearer takes the farther of them, so
     # that nothing behind a surface leaks through its holes; edges and corners are untouched.
     "fill_cracks": True,
+    # Fill I_p's holes: a source point writes one colour pixel, so where a source is magnified (the target nearer
+    # the surface than the source was) I_p is a grid of dots. A pixel with no colour that the coarse depth covers
+    # takes the mean colour of the coloured pixels within this radius whose nearest point lies on its surface
+    # (depth within the tolerance above of the coarse depth there), and joins image_mask. 0: off (the default
+    # until measured on the development set; see docs/results.md).
+    "fill_holes": 0,
     "feature_stride": 8,
     "feature_grid": "xfeat",      # target grid: 'xfeat' (sides rounded down to multiples of 32) or 'floor' (H // s)
     "cell_offset": 0.0,           # pixel of cell (j, i) in the resized image: (s i + o, s j + o)
@@ -454,6 +460,34 @@ def _fill_cracks(zb: torch.Tensor) -> torch.Tensor:
     return torch.minimum(zb, fill)
 
 
+def _fill_holes(image: torch.Tensor, mask: torch.Tensor, z_point: torch.Tensor, z_coarse: torch.Tensor, r: int,
+                rel: float, tol_abs: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """I_p with its holes filled (the conf's ``fill_holes``): image (B, 3, H, W), mask (B, H, W) bool,
+    z_point (B, 1, H, W) the nearest point's depth per pixel (inf: none), z_coarse (B, 1, H, W) the coarse depth.
+
+    A pixel outside the mask where z_coarse is finite takes the mean colour of the masked pixels q within the
+    (2r + 1)^2 window with z_point[q] <= z_coarse * (1 + rel) + tol_abs (its own surface, not one behind it);
+    one pass over the window's offsets (no iteration: a hole wider than 2r + 1 stays a hole)."""
+    H, W = image.shape[-2:]
+    hole = ~mask[:, None] & torch.isfinite(z_coarse)
+    if not bool(hole.any()):
+        return image, mask
+    valid = mask[:, None].to(image.dtype)
+    pc = F.pad(image * valid, (r, r, r, r))
+    pv = F.pad(valid, (r, r, r, r))
+    pz = F.pad(z_point, (r, r, r, r), value=float("inf"))
+    limit = z_coarse * (1 + rel) + tol_abs
+    csum, n = torch.zeros_like(image), torch.zeros_like(valid)
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            w = pv[..., dy:dy + H, dx:dx + W] * (pz[..., dy:dy + H, dx:dx + W] <= limit)
+            csum += pc[..., dy:dy + H, dx:dx + W] * w
+            n += w
+    filled = hole & (n > 0)
+    image = torch.where(filled, csum / n.clamp(min=1), image)
+    return image, mask | filled[:, 0]
+
+
 def merge_keypoints(keypoints: torch.Tensor, scores: torch.Tensor, groups: torch.Tensor,
                     radius: float, max_iterations: int = 50) -> torch.Tensor:
     """Keep mask (M,) after merging keypoints of different groups (sources) closer than ``radius``.
@@ -634,6 +668,9 @@ def render_batch(target_cameras: Sequence[dict], target_poses, sources: Sequence
     image = (csum / count.clamp(min=1)[:, None]).view(B, H, W, 3).permute(0, 3, 1, 2)
     image_mask = (count > 0).view(B, H, W)
     del splats
+    if int(conf["fill_holes"]) > 0:
+        image, image_mask = _fill_holes(image, image_mask, zb.view(B, 1, H, W), zbuf.view(B, 1, H, W),
+                                        int(conf["fill_holes"]), rel, tol_abs)
 
     def visible(uv, z, b):
         """Mask of projections inside the target and not occluded (depth test against the coarse depth)."""

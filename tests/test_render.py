@@ -176,6 +176,28 @@ def test_point_behind_a_wall_is_occluded():
     assert torch.allclose(out["depth"][m], torch.tensor(2.0), atol=0.1)
 
 
+def test_fill_holes_closes_the_dots_of_a_magnified_source_with_its_own_surface():
+    cam = make_camera(64, 48, 50.0)
+    down, up = look_at_rotation(0, -90), look_at_rotation(0, 90)
+    wall = plane_source(cam, look_pose([0, 0, 4.0], down), 0.0, (255, 0, 0))  # seen from 4 m
+    behind = plane_source(cam, look_pose([0, 0, -4], up), -2.0, (0, 255, 0), seed=1)
+    target = look_pose([0.1, 0.05, 1.5], down)  # 1.5 m from the wall: magnified about 2.7 x
+
+    dots = render(cam, target, [wall])
+    assert dots["image_mask"].float().mean() < 0.3  # one pixel per source point: a grid of dots
+    filled = render(cam, target, [wall], {"fill_holes": 2})
+    assert filled["image_mask"].float().mean() > 0.95
+    assert torch.equal(filled["image"][:, dots["image_mask"]], dots["image"][:, dots["image_mask"]])
+    assert torch.allclose(filled["image"][0][filled["image_mask"]], torch.tensor(1.0))
+    for key in ("depth", "features", "feature_mask", "keypoints"):  # only I_p and its mask change
+        assert torch.equal(filled[key], dots[key]), key
+
+    # the plane behind shows through the dots' coarse depth nowhere, and never fills a hole of the wall
+    both = render(cam, target, [behind, wall], {"fill_holes": 2})
+    m = both["image_mask"]
+    assert m.float().mean() > 0.95 and (both["image"][1][m] == 0).all()
+
+
 # --------------------------------------------------------------------------------------
 # Merging keypoints of different sources
 # --------------------------------------------------------------------------------------

@@ -12,8 +12,7 @@ output differences:
     python -m bench.bench_rendernet [--sizes 512x384] [--threads 1] [--reps 15] [--against HEAD~3]
 
 With ``--run DIR``: uses a generated ``benchmark`` run (dataset + the real database's hloc files) READ-ONLY: the
-builds run on
-copies of features.h5 / global-feats.h5 / the fitted global model in ``--workdir`` (default
+builds run on copies of features.h5 / global-feats.h5 / the fitted global model in ``--workdir`` (default
 outputs/bench_rendernet, which also keeps the cutout poses recovered from XYZcut: about 2 minutes the first time).
 
 1. **Per view**, at each ``--sizes`` (default 640x480 and the preset's cutout size) and each ``--threads``:

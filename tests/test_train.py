@@ -2,6 +2,7 @@
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -167,6 +168,8 @@ def test_finetune_never_uses_target_as_source(dataset, tmp_path, monkeypatch):
     assert out == tmp_path / "ft" / "finetune" / T.CHECKPOINT
     ckpt = load_checkpoint(out, {"local": "xfeat", "global": "gem"})
     assert ckpt["extra"]["stage"] == "finetune"
+    plot = cv2.imread(str(out.parent / T.LOSS_PLOT))  # the stage's losses per epoch, beside its log
+    assert plot is not None and plot.shape == (420, 720, 3) and (plot < 128).any(axis=2).mean() > 0.005
     assert len(seen) >= 4
     for target, sources in seen:
         assert sources and target not in sources
@@ -174,6 +177,19 @@ def test_finetune_never_uses_target_as_source(dataset, tmp_path, monkeypatch):
         ty = parse_cutout_name(target).yaw
         assert all(min(abs(parse_cutout_name(s).yaw - ty), 360 - abs(parse_cutout_name(s).yaw - ty)) == 30
                    for s in sources)
+
+
+def test_loss_plot_draws_the_curves_of_the_log(tmp_path):
+    epochs = [{"epoch": i, "train_total": 5.0 - 0.3 * i, "val_total": 5.2 - 0.2 * i, "train_local": 3.0 - 0.2 * i}
+              for i in range(4)]
+    path = T.plot_losses(epochs, tmp_path / "x.png", "pretrain")
+    img = cv2.imread(str(path))
+    assert img.shape == (420, 720, 3) and not (tmp_path / "x.png.tmp").exists()
+    red = (img[..., 2] > 150) & (img[..., 0] < 90) & (img[..., 1] < 90)  # train_local's colour; no global curve
+    blue = (img[..., 0] > 150) & (img[..., 2] < 60)
+    assert red.sum() > 200 and blue.sum() == 0
+    one = cv2.imread(str(T.plot_losses(epochs[:1], tmp_path / "one.png")))  # one epoch: points, no error
+    assert one is not None
 
 
 # ---------------------------------------------------------------------------------------------

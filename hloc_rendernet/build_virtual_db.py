@@ -82,6 +82,7 @@ import argparse
 import collections
 import contextlib
 import json
+import os
 import time
 from pathlib import Path
 from typing import Optional
@@ -109,6 +110,12 @@ from .teachers.xfeat import XFeat, sample_dense_descriptors
 MODES = ("rendernet", "projected", "render_image")
 GEOMETRY_FILE = "virtual-geometry.h5"
 REPORT_FILE = "virtual-db-report.json"
+# The verdicts of the validity checks of the views this folder's build record asked for, so that a row rebuilt
+# (VA, VA + PR and the augmented rows share a folder) does not check again the views it rejected: at InLoc's scale
+# that is minutes a row. Our own JSON: {"hloc_rendernet": VALIDITY_STEP, "key": sha256 of the build record and
+# the virtual-views conf, "views": {name: {"pose", "valid", "free", "reason"}}}.
+VALIDITY_FILE = "virtual-validity.json"
+VALIDITY_STEP = "virtual_view_validity"
 LOCAL_TEACHER_DIMS = {"xfeat": 64, "superpoint": 256, "superpoint_inloc": 256, "superpoint_aachen": 256,
                       "superpoint_max": 256}
 DIM_TO_LOCAL_TEACHER = {64: "xfeat", 256: "superpoint"}
@@ -272,6 +279,43 @@ def network_inputs(rendered: dict, camera: dict) -> dict:
     """RenderNet's input (batch of one) from one render, with ``size`` (W, H) of the virtual image;
     see :func:`rendernet.network_inputs`."""
     return {**rendernet_inputs([rendered]), "size": (int(camera["width"]), int(camera["height"]))}
+
+
+def _pose_key(view: dict) -> str:
+    return provenance.canonical({"camera": view["camera"],
+                                 "cam_from_world": np.asarray(view["cam_from_world"], np.float64).tolist()})
+
+
+def _validated(views: list[dict], dataset, vconf: dict, path: Path, build: dict) -> tuple[list[dict], dict]:
+    """:func:`virtual_views.filter_valid` of views, with the verdicts recorded in path (:data:`VALIDITY_FILE`) by
+    earlier runs of the same build record and conf taken as they are; the new verdicts are added to it. A file of
+    that name that is not ours is refused, never read or replaced; one of another record is started over."""
+    key = provenance.sha256_of({"build": build, "virtual_conf": vconf})
+    cached = {}
+    if path.exists():
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            data = {"error": f"{type(e).__name__}: {e}"}
+        if not isinstance(data, dict) or data.get("hloc_rendernet") != VALIDITY_STEP:
+            why = data.get("error", "no marker of ours") if isinstance(data, dict) else "not a JSON object"
+            raise provenance.ProvenanceError(f"{path} exists but is not a validity file of this package ({why}): "
+                                             "it is never overwritten; move it away or use another --outputs folder")
+        if data.get("key") == key and isinstance(data.get("views"), dict):
+            cached = data["views"]
+    known = {v["name"]: cached[v["name"]] for v in views
+             if v["name"] in cached and cached[v["name"]].get("pose") == _pose_key(v)}
+    if known:
+        logger.info("Validity of %d of the %d views read from %s.", len(known), len(views), path)
+    kept, report = vv.filter_valid(views, dataset, vconf, known=known)
+    if len(known) < len(views):
+        entries = {**cached, **{v["name"]: {"pose": _pose_key(v), **{k: report["views"][v["name"]][k]
+                                                                     for k in ("valid", "free", "reason")}}
+                                for v in views}}
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"hloc_rendernet": VALIDITY_STEP, "key": key, "views": entries}, default=float))
+        os.replace(tmp, path)
+    return kept, report
 
 
 def reference_group(path: Path, what: str, keys) -> dict:
@@ -706,7 +750,7 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     if conf["validate"] and todo:
         if skipped_done:  # filter_valid's counts below are of these views only
             logger.info("Validating the %d views not built yet.", len(todo))
-        todo, vreport = vv.filter_valid(todo, dataset, vv.resolve_conf(virtual_conf))
+        todo, vreport = _validated(todo, dataset, vv.resolve_conf(virtual_conf), outputs / VALIDITY_FILE, build)
         report["validity"] = {k: v for k, v in vreport.items() if k != "views"}
     report["valid"] = len(todo)
     if max_views is not None:

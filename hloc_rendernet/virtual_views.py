@@ -582,14 +582,21 @@ def is_valid(view: dict, dataset=None, conf: Optional[dict] = None, coverage=Non
 
 
 def filter_valid(views: Iterable[dict], dataset=None, conf: Optional[dict] = None, coverage=None,
-                 free_space=None, validator: Optional[ViewValidator] = None) -> tuple[list[dict], dict]:
+                 free_space=None, validator: Optional[ViewValidator] = None,
+                 known: Optional[dict] = None) -> tuple[list[dict], dict]:
     """(the valid views, a report) where the report is ``{"floors": {floor: {total, kept, fraction,
-    not_free, low_coverage}}, "total", "kept", "fraction", "views": {name: check}}``; logged per floor."""
-    validator = validator or ViewValidator(dataset, conf, coverage, free_space)
+    not_free, low_coverage}}, "total", "kept", "fraction", "views": {name: check}}``; logged per floor.
+    known: {name: check} of views validated before (their checks are taken as they are; the validator, which
+    loads the database geometry, is built only for the others)."""
+    known = known or {}
     kept, checks = [], {}
     floors = defaultdict(lambda: {"total": 0, "kept": 0, "not_free": 0, "low_coverage": 0})
     for view in views:
-        r = validator.check(view)
+        if view["name"] in known:
+            r = known[view["name"]]
+        else:
+            validator = validator or ViewValidator(dataset, conf, coverage, free_space)
+            r = validator.check(view)
         checks[view["name"]] = r
         st = floors[str(view.get("floor"))]
         st["total"] += 1

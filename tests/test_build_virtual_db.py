@@ -1,5 +1,6 @@
 """Virtual database builder on the `tiny` preset: hloc-valid groups, geometry, resuming, modes, errors."""
 
+import json
 import shutil
 
 import h5py
@@ -151,6 +152,36 @@ def test_resume_writes_nothing_twice(env, built, monkeypatch):
            views=env["sampled"])
     assert sorted(n for _, n in calls) == [name] * 3 and len({f for f, _ in calls}) == 3
     assert io.list_h5_names(built["feats"]) == before
+
+
+def test_a_rebuild_reads_the_validity_of_the_views_it_rejected(env, built, monkeypatch, tmp_path):
+    path = built["dir"] / "out" / B.VALIDITY_FILE
+    verdicts = json.loads(path.read_text())["views"]
+    kept = {v["name"] for v in env["views"]}
+    rejected = [v["name"] for v in env["sampled"] if v["name"] not in kept]
+    assert rejected and all(not verdicts[n]["valid"] for n in rejected) and all(verdicts[n]["valid"] for n in kept)
+    out = tmp_path / "copy"
+    shutil.copytree(built["dir"], out)
+    feats, glob = out / built["feats"].name, out / built["glob"].name
+
+    def check_again(self, view):
+        raise AssertionError(f"{view['name']} validated again")
+    with monkeypatch.context() as m:
+        m.setattr(V.ViewValidator, "check", check_again)
+        B.main(None, feats, glob, env["ckpt"], out / "out", dataset=env["dataset"], views=env["sampled"])
+    # another virtual-views conf (its validity thresholds) checks them again
+    checked = []
+    real_check = V.ViewValidator.check
+    monkeypatch.setattr(V.ViewValidator, "check", lambda self, view: (checked.append(view["name"]),
+                                                                      real_check(self, view))[1])
+    B.main(None, feats, glob, env["ckpt"], out / "out", dataset=env["dataset"], views=env["sampled"],
+           virtual_conf={"min_coverage": 0.9})
+    assert sorted(checked) == sorted(rejected)
+    # a file of that name that is not ours is refused and left as it is
+    (out / "out" / B.VALIDITY_FILE).write_text('{"mine": 1}')
+    with pytest.raises(B.provenance.ProvenanceError, match="not a validity file of this package"):
+        B.main(None, feats, glob, env["ckpt"], out / "out", dataset=env["dataset"], views=env["sampled"])
+    assert (out / "out" / B.VALIDITY_FILE).read_text() == '{"mine": 1}'
 
 
 def test_projected_mode_descriptors_are_the_rendered_ones(env, tmp_path):

@@ -303,15 +303,14 @@ def _validated(views: list[dict], dataset, vconf: dict, path: Path, build: dict)
                                              "it is never overwritten; move it away or use another --outputs folder")
         if data.get("key") == key and isinstance(data.get("views"), dict):
             cached = data["views"]
-    known = {v["name"]: cached[v["name"]] for v in views
-             if v["name"] in cached and cached[v["name"]].get("pose") == _pose_key(v)}
+    poses = {v["name"]: _pose_key(v) for v in views}
+    known = {n: cached[n] for n, pose in poses.items() if n in cached and cached[n].get("pose") == pose}
     if known:
         logger.info("Validity of %d of the %d views read from %s.", len(known), len(views), path)
     kept, report = vv.filter_valid(views, dataset, vconf, known=known)
     if len(known) < len(views):
-        entries = {**cached, **{v["name"]: {"pose": _pose_key(v), **{k: report["views"][v["name"]][k]
-                                                                     for k in ("valid", "free", "reason")}}
-                                for v in views}}
+        entries = {**cached, **{n: {"pose": pose, **{k: report["views"][n][k] for k in ("valid", "free", "reason")}}
+                                for n, pose in poses.items()}}
         tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps({"hloc_rendernet": VALIDITY_STEP, "key": key, "views": entries}, default=float))
         os.replace(tmp, path)

@@ -381,8 +381,6 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
     if missing:
         checkpoints.update(train_checkpoints(dataset_dir, outputs, files["global_model"], train_overrides,
                                              which=missing, overwrite=overwrite))
-        # fine-tuning recovered the cutout poses into OUTPUTS' cache: read them rather than recover them again
-        dataset = InLocDataset(dataset_dir, cache_dir=outputs)
     for row in rows:
         if ROWS[row].kind != "stock":
             results[row] = run_row(dataset, files, outputs, row, checkpoints, gt, refine_conf, build_conf,

@@ -171,6 +171,21 @@ def test_pose_cache(dataset_dir, tmp_path, monkeypatch):
         InLocDataset(root, cache_dir=cache).cutout_pose(name)
 
 
+def test_pose_cache_sees_what_another_dataset_object_wrote(dataset_dir, tmp_path, monkeypatch):
+    root, _ = dataset_dir
+    early = InLocDataset(root, cache_dir=tmp_path)  # made before the cache file exists
+    writer = InLocDataset(root, cache_dir=tmp_path)
+    writer.precompute_poses()
+    expected = {n: writer.cutout_pose(n) for n in writer.database_names()}
+
+    def fail(*args, **kwargs):
+        raise AssertionError("XYZcut read although the pose is cached")
+    monkeypatch.setattr(inloc_mod, "read_xyzcut", fail)
+    for n, (camera, T, rmse) in expected.items():
+        camera2, T2, rmse2 = early.cutout_pose(n)
+        assert camera2 == camera and np.allclose(T2, T) and rmse2 == rmse
+
+
 def test_planar_cutout_borrows_scan_intrinsics(dataset_dir):
     root, truth = dataset_dir
     # Half a metre from the wall x = 5, looking at it: every valid pixel is on one plane.

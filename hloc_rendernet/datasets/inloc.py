@@ -437,8 +437,22 @@ class _PoseCache:
         self.entries: dict[str, dict] = {}
         self.dirty = 0
         self.last_flush = time.time()
-        if self.path is not None and self.path.exists():
-            self.entries = dict(self._read().get(self.root, {}))
+        self.read_mtime = None  # the file's mtime when its entries were last merged in
+        self._merge_file()
+
+    def _mtime(self) -> Optional[int]:
+        try:
+            return os.stat(self.path).st_mtime_ns if self.path is not None else None
+        except OSError:
+            return None
+
+    def _merge_file(self):
+        """Take in the file's entries of this root (another process or dataset object may have added some since);
+        the entries not flushed yet keep theirs."""
+        mtime = self._mtime()
+        if mtime is not None and mtime != self.read_mtime:
+            self.entries = {**self._read().get(self.root, {}), **self.entries}
+            self.read_mtime = mtime
 
     def _read(self) -> dict:
         """The cache's datasets (of this method version), after checking the file is ours."""
@@ -459,6 +473,8 @@ class _PoseCache:
         return data["datasets"]
 
     def get(self, name: str, mat_path: Path) -> Optional[dict]:
+        if name not in self.entries:
+            self._merge_file()
         entry = self.entries.get(name)
         if entry is None or entry.get("version") != POSE_METHOD_VERSION:
             return None
@@ -489,7 +505,8 @@ class _PoseCache:
         tmp.write_text(json.dumps({"version": POSE_METHOD_VERSION, "provenance": pose_cache_record(),
                                    "datasets": datasets}))
         os.replace(tmp, self.path)
-        self.dirty, self.last_flush = 0, time.time()
+        self.entries = merged
+        self.dirty, self.last_flush, self.read_mtime = 0, time.time(), self._mtime()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -11,21 +11,14 @@ is decoded by libjpeg at 1/f of its size (``cv2.IMREAD_REDUCED_*``, the scaled I
 2 that divides both sides (so that the decoded pixels tile the image exactly) and leaves the decoded image
 at least ``reduced_decode_margin`` (default 3) times the target size on both sides, then resized exactly to
 the same target size as without it (INTER_AREA, only ever downscaling). A 4032 x 3024 query resized to 640 x
-480 or 480 x 360 is decoded at 2016 x 1512 (f = 2), to 320 x 240 at 1008 x 756 (f = 4): read + resize took
-4.6x less time at 640, 3.4x at 480 and 8.3x at 320 (one thread, interleaved, on a loaded 2-core machine;
-with XFeat, the extraction 2.6x, 2.5x and 4.7x). A 12 MP decode, and the float copy the exact resize works
-on, are most of a query's extraction.
+480 or 480 x 360 is decoded at 2016 x 1512 (f = 2), to 320 x 240 at 1008 x 756 (f = 4). A 12 MP decode, and the
+float copy the exact resize works on, are most of a query's extraction.
 
 It is not exact, and we chose it over an exact path because there is no faster exact one: OpenCV already
 decodes with libjpeg-turbo, and PIL's ``draft`` mode is the same scaled IDCT. The scaled IDCT is a box
 filter aligned to the 8 x 8 blocks, so the resized image differs by a few grey levels and some of XFeat's
-keypoints move or cross the detection threshold. The margin bounds that. Measured on the synthetic queries
-(tiny and demo presets, resize_max 320-640): with margin 3 (decoded / target >= 3.15 there), 94-98 % of the
-keypoints keep a counterpart within 1 px of the resized image, and matched descriptors a mean cosine >=
-0.9999 (5th percentile >= 0.9998). Rounding the exact resize to whole grey levels moves more keypoints than
-that (at least 89 %, on average 92-96 %, within 1 px): XFeat's weakest detections are that sensitive. Margin
-2 (ratio ~2.1 at 480) keeps 87-94 %, and margin 1 (the largest f that only downscales; ratio 1.05 at 480)
-76-94 %. tests/test_fast_decode.py holds the tolerance.
+keypoints move or cross the detection threshold; the margin bounds that (its measurements, the speed-ups and the
+table with each decode: docs/cost.md, "Query extraction"). tests/test_fast_decode.py holds the tolerance.
 
 The original size (``image_size``, and the scale of the keypoints back to the original pixels) is read from
 the JPEG header (PIL parses only the header), not derived from the reduced decode. EXIF orientation is

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from hloc_rendernet import build_virtual_db as B
 from hloc_rendernet import io, localize, match_features, pairs_from_overlaps, pairs_from_retrieval
 from hloc_rendernet.build_virtual_db import RenderImageNet
-from hloc_rendernet.datasets import synthetic
+from hloc_rendernet.datasets.synthetic import cameras
 from hloc_rendernet.geometry import pixel_rays, pose_error
 from hloc_rendernet.pose_refinement import PoseRefiner
 from hloc_rendernet.rendernet import RenderNet, save_checkpoint
@@ -226,11 +226,11 @@ def test_ablation_writes_every_row(tiny, tiny_baseline_of, tmp_path, monkeypatch
     overlaps = bench_va.Overlaps(tiny, [vdir / "virtual-geometry.h5"])
     for v in io.list_h5_names(vdir / "virtual-geometry.h5")[:3]:
         floor, camera, T = overlaps.view(v)
-        depth = synthetic._render(overlaps.scene(floor), camera, T)["depth"]
+        depth = cameras._render(overlaps.scene(floor), camera, T)["depth"]
         for q in [q for q in sorted(joint) if f"/{floor}_" in q]:
             points, n_total = overlaps.query(q)
-            rule = synthetic._overlaps(points, np.zeros(len(points), np.int64), np.array([n_total], float), camera, T,
-                                       depth, overlaps.knobs["overlap_depth_tol"])[0]
+            rule = cameras._overlaps(points, np.zeros(len(points), np.int64), np.array([n_total], float), camera, T,
+                                     depth, overlaps.knobs["overlap_depth_tol"])[0]
             assert overlaps(q, v) == pytest.approx(rule, abs=0.05)
     va_logs = json.loads(bench_va.row_logs(out, "VA (RenderNet)").read_text())["loc"]
     ok = [v for v in va_logs.values() if v["success"]]

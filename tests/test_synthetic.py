@@ -10,6 +10,7 @@ import pytest
 import scipy.io
 
 from hloc_rendernet.datasets import synthetic as S
+from hloc_rendernet.datasets.synthetic.scene import _cast_brute
 from hloc_rendernet.geometry import camera_center, pixel_rays
 from hloc_rendernet.io import read_intrinsics, read_poses
 
@@ -146,12 +147,12 @@ def test_culled_raycast_equals_brute_force():
     d = rng.normal(size=(3000, 3))
     out = scene.raycast(o, d)
     lo, hi, _, ids = scene.boxes()
-    t, k, _ = S._cast_brute(np.broadcast_to(o, d.shape), d / np.linalg.norm(d, axis=1, keepdims=True), lo, hi)
+    t, k, _ = _cast_brute(np.broadcast_to(o, d.shape), d / np.linalg.norm(d, axis=1, keepdims=True), lo, hi)
     np.testing.assert_allclose(out["depth"], t, rtol=1e-9)
     assert np.array_equal(out["box_id"], np.where(k >= 0, ids[k], -1))
     # Several origins agree too.
     o2 = o + rng.uniform(-0.2, 0.2, (5, 3))[rng.integers(5, size=3000)]  # grouped by origin
-    t2, _, _ = S._cast_brute(o2, d / np.linalg.norm(d, axis=1, keepdims=True), lo, hi)
+    t2, _, _ = _cast_brute(o2, d / np.linalg.norm(d, axis=1, keepdims=True), lo, hi)
     np.testing.assert_allclose(scene.raycast(o2, d)["depth"], t2, rtol=1e-9)
 
 

@@ -8,6 +8,7 @@ import pytest
 import scipy.io
 
 from hloc_rendernet.datasets import synthetic
+from hloc_rendernet.datasets.synthetic import cameras, generate, writers
 from hloc_rendernet.datasets.inloc import InLocDataset, read_alignment
 
 from conftest import TINY_SEED
@@ -34,7 +35,7 @@ def _same_tree(a, b) -> list[str]:
 def test_scan_knobs_off_keep_the_earlier_markers(tiny):
     marker = json.loads((tiny / synthetic.MARKER).read_text())
     assert not set(synthetic.SCAN_KNOBS_OFF) & set(marker["config"])
-    inloc = synthetic._marker("inloc", 0, synthetic.resolve_preset("inloc")[1])
+    inloc = generate._marker("inloc", 0, synthetic.resolve_preset("inloc")[1])
     assert set(synthetic.SCAN_KNOBS_OFF) <= set(inloc["config"])
 
 
@@ -96,7 +97,7 @@ def test_killed_generation_resumes_to_the_same_bytes(tmp_path, tiny, monkeypatch
     fresh = tiny
     out = tmp_path / "dataset"
     calls = {"n": 0}
-    overlaps = synthetic._overlaps
+    overlaps = cameras._overlaps
 
     def dying(*args, **kwargs):  # the run dies after a few cutouts, as a kill would stop it
         calls["n"] += 1
@@ -104,19 +105,19 @@ def test_killed_generation_resumes_to_the_same_bytes(tmp_path, tiny, monkeypatch
             raise KeyboardInterrupt("killed")
         return overlaps(*args, **kwargs)
 
-    monkeypatch.setattr(synthetic, "_overlaps", dying)
+    monkeypatch.setattr(writers, "_overlaps", dying)
     with pytest.raises(KeyboardInterrupt):
         synthetic.main(out, preset="tiny", seed=TINY_SEED, workers=1)
     assert (out / synthetic.PARTIAL_MARKER).exists() and (out / synthetic.RESUME_DIR).exists()
-    monkeypatch.setattr(synthetic, "_overlaps", overlaps)
+    monkeypatch.setattr(writers, "_overlaps", overlaps)
     measured = {"n": 0}
-    measurement = synthetic.scan_measurement
+    measurement = writers.scan_measurement
 
     def counting(*args, **kwargs):  # called once per cutout rendered
         measured["n"] += 1
         return measurement(*args, **kwargs)
 
-    monkeypatch.setattr(synthetic, "scan_measurement", counting)
+    monkeypatch.setattr(writers, "scan_measurement", counting)
     synthetic.main(out, preset="tiny", seed=TINY_SEED, workers=1)
     assert not (out / synthetic.RESUME_DIR).exists()
     assert _same_tree(fresh, out) == []

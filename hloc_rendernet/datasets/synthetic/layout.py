@@ -4,6 +4,8 @@ furniture and posters, what changes at query time, its lights, and the positions
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
 from ...geometry import pose_matrix
@@ -225,170 +227,181 @@ def _item_boxes(kind, fp, h, mat, front_mat, front_face, height):
 _FRONT_FACE = {0: 1, 1: 0, 2: 3, 3: 2}
 
 
-def _build_scene(knobs: dict, seed: int, name: str, style: dict, n_rooms: int) -> Scene:
-    rng_layout = _rng(seed, name, "layout")
-    rng_mat = _rng(seed, name, "materials")
-    rng_furn = _rng(seed, name, "furniture")
-    rng_move = _rng(seed, name, "moved")
-    height = float(style["height"])
-    rooms, walls = _layout(rng_layout, style, n_rooms)
-    _add_openings(rng_layout, walls, rooms, style, knobs, height)
+def _new_wall(M: _Materials, rng_mat, knobs: dict) -> int:
+    """A new wall material: bare plaster (``bare_wall_prob``) or a textured wallpaper / photo."""
+    if rng_mat.random() < knobs["bare_wall_prob"]:
+        return M.add("plaster", rng_mat.uniform(100, 200), _pale(rng_mat), False)
+    tex = WALLPAPERS[int(rng_mat.integers(len(WALLPAPERS)))]
+    return M.add(tex, rng_mat.uniform(*TEX_SCALE.get(tex, DEFAULT_TEX_SCALE)), _tint_for(rng_mat, tex), True)
 
-    repeat_floor = "scannet" if name.startswith("scannet-") else name  # training scenes share one entry
-    M = _Materials(rng_mat, per_floor(knobs["texture_repeat_prob"], repeat_floor))
 
-    def new_wall():
-        if rng_mat.random() < knobs["bare_wall_prob"]:
-            return M.add("plaster", rng_mat.uniform(100, 200), _pale(rng_mat), False)
-        tex = WALLPAPERS[int(rng_mat.integers(len(WALLPAPERS)))]
-        return M.add(tex, rng_mat.uniform(*TEX_SCALE.get(tex, DEFAULT_TEX_SCALE)), _tint_for(rng_mat, tex), True)
+def _new_floor(M: _Materials, rng_mat) -> int:
+    """A new floor material: carpet, tiles, or textured concrete / wood."""
+    r = rng_mat.random()
+    if r < 0.45:
+        return M.add("carpet", rng_mat.uniform(250, 400), _pale(rng_mat, (0.05, 0.3), (0.45, 0.8)), False)
+    if r < 0.8:
+        return M.add("floor_tiles", rng_mat.uniform(200, 300), _pale(rng_mat, (0.0, 0.2), (0.75, 1.0)), False)
+    tex = ("concrete", "wood")[int(rng_mat.integers(2))]
+    return M.add(tex, rng_mat.uniform(*TEX_SCALE[tex]), _tint_for(rng_mat, tex), True)
 
-    def new_floor():
-        r = rng_mat.random()
-        if r < 0.45:
-            return M.add("carpet", rng_mat.uniform(250, 400), _pale(rng_mat, (0.05, 0.3), (0.45, 0.8)), False)
-        if r < 0.8:
-            return M.add("floor_tiles", rng_mat.uniform(200, 300), _pale(rng_mat, (0.0, 0.2), (0.75, 1.0)), False)
-        tex = ("concrete", "wood")[int(rng_mat.integers(2))]
-        return M.add(tex, rng_mat.uniform(*TEX_SCALE[tex]), _tint_for(rng_mat, tex), True)
 
-    def new_ceiling():
-        if rng_mat.random() < 0.7:
-            return M.add("ceiling_tiles", rng_mat.uniform(180, 250), _pale(rng_mat, (0.0, 0.05), (0.95, 1.0)), False)
-        return M.add("plaster", 150.0, _pale(rng_mat, (0.0, 0.05), (0.95, 1.0)), False)
+def _new_ceiling(M: _Materials, rng_mat) -> int:
+    """A new ceiling material: ceiling tiles or plaster."""
+    if rng_mat.random() < 0.7:
+        return M.add("ceiling_tiles", rng_mat.uniform(180, 250), _pale(rng_mat, (0.0, 0.05), (0.95, 1.0)), False)
+    return M.add("plaster", 150.0, _pale(rng_mat, (0.0, 0.05), (0.95, 1.0)), False)
 
-    def new_furniture():
-        tex = FURNITURE_TEXTURES[int(rng_mat.integers(len(FURNITURE_TEXTURES)))]
-        return M.add(tex, rng_mat.uniform(*TEX_SCALE.get(tex, DEFAULT_TEX_SCALE)), _tint_for(rng_mat, tex), True)
 
+def _new_furniture(M: _Materials, rng_mat) -> int:
+    """A new furniture material (one of FURNITURE_TEXTURES)."""
+    tex = FURNITURE_TEXTURES[int(rng_mat.integers(len(FURNITURE_TEXTURES)))]
+    return M.add(tex, rng_mat.uniform(*TEX_SCALE.get(tex, DEFAULT_TEX_SCALE)), _tint_for(rng_mat, tex), True)
+
+
+def _room_materials(M: _Materials, rng_mat, knobs: dict, rooms):
+    """The outer wall material, and per room its 6 wall-face materials, its floor and its ceiling material:
+    (outer_mat, room_mats [[6 ints]], floor_mats [int], ceil_mats [int])."""
     outer_mat = M.add("concrete", 150.0, np.full(3, 0.7), False)
     room_mats, floor_mats, ceil_mats = [], [], []
     for r in rooms:
-        base = M.pick("wall", new_wall)
+        base = M.pick("wall", partial(_new_wall, M, rng_mat, knobs))
         mats = [base] * 6
         if rng_mat.random() < knobs["accent_wall_prob"]:
-            mats[int(rng_mat.integers(4))] = M.pick("wall", new_wall)
+            mats[int(rng_mat.integers(4))] = M.pick("wall", partial(_new_wall, M, rng_mat, knobs))
         room_mats.append(mats)
-        floor_mats.append(M.pick("floor", new_floor))
-        ceil_mats.append(M.pick("ceiling", new_ceiling))
+        floor_mats.append(M.pick("floor", partial(_new_floor, M, rng_mat)))
+        ceil_mats.append(M.pick("ceiling", partial(_new_ceiling, M, rng_mat)))
+    return outer_mat, room_mats, floor_mats, ceil_mats
 
-    bld = _Builder()
-    for ri, r in enumerate(rooms):
-        x0, y0, x1, y1 = r["rect"]
-        bld.add((x0, y0, -SLAB_T), (x1, y1, 0.0), floor_mats[ri], "floor")
-        bld.add((x0, y0, height), (x1, y1, height + SLAB_T), ceil_mats[ri], "ceiling")
-    _wall_boxes(bld, walls, rooms, room_mats, outer_mat, height)
 
-    # Furniture and posters.
+def _place_furniture(bld: _Builder, M: _Materials, rng_mat, rng_furn, knobs: dict, rooms, ri: int, sides: dict,
+                     names: list, p: np.ndarray, items: list, height: float) -> list:
+    """Furniture of room ``ri`` into bld, its items appended to ``items``; returns the placed footprints
+    [(rect, gap, along, side, s0, s1, h)] that the posters avoid."""
+    r = rooms[ri]
+    interior = r["interior"]
+    ix0, iy0, ix1, iy1 = interior
+    area = (ix1 - ix0) * (iy1 - iy0)
+    forbidden = []  # (rect, max_height_allowed)
+    for side, ops in sides.items():
+        for s0, s1, z0, z1, kind in ops:
+            if kind == "door":
+                forbidden.append((_side_rect(interior, side, s0 - 0.3, s1 + 0.3, 1.3), 0.0))
+            else:
+                forbidden.append((_side_rect(interior, side, s0, s1, 0.8), z0 - 0.05))
+    placed = []  # (rect, gap, along, side, s0, s1, h)
+    density = knobs["furniture_density"] * (0.5 if r["kind"] == "corridor" else 1.0)
+    n_items = int(np.clip(rng_furn.poisson(area * density), 1 if area > 6 else 0, 14))
+    for _ in range(n_items):
+        kind = names[int(rng_furn.choice(len(names), p=p / p.sum()))]
+        if r["kind"] == "corridor" and kind in ("table", "pillar", "desk"):
+            kind = "cabinet"
+        if kind == "pillar" and area < 30:
+            kind = "crate"
+        along, wr, dr, hr = _ITEMS[kind]
+        for _try in range(30):
+            w, d = rng_furn.uniform(*wr), rng_furn.uniform(*dr)
+            h = height if kind == "pillar" else rng_furn.uniform(*hr)
+            if along:
+                side = int(rng_furn.integers(4))
+                lo_s, hi_s = (iy0, iy1) if side < 2 else (ix0, ix1)
+                if hi_s - lo_s < w + 0.1:
+                    continue
+                s0 = rng_furn.uniform(lo_s + 0.02, hi_s - 0.02 - w)
+                fp = _side_rect(interior, side, s0, s0 + w, d)
+                gap = 0.1
+            else:
+                side, s0 = -1, 0.0
+                if kind == "table" and rng_furn.random() < 0.5:
+                    w, d = d, w
+                m = 0.7
+                if ix1 - ix0 < w + 2 * m or iy1 - iy0 < d + 2 * m:
+                    continue
+                cx = rng_furn.uniform(ix0 + m + w / 2, ix1 - m - w / 2)
+                cy = rng_furn.uniform(iy0 + m + d / 2, iy1 - m - d / 2)
+                fp = (cx - w / 2, cy - d / 2, cx + w / 2, cy + d / 2)
+                gap = 0.7
+            if any(_rect_gap(fp, q[0]) < max(gap, q[1]) for q in placed):
+                continue
+            if any(_rect_gap(fp, f) < 0 and h > hmax for f, hmax in forbidden):
+                continue
+            placed.append((fp, gap, along, side, s0, s0 + w, h))
+            mat = M.pick(f"furniture:{kind}", partial(_new_furniture, M, rng_mat))
+            front = None
+            if kind == "shelf":
+                front = M.pick("furniture:bookshelf", lambda: M.add(
+                    "bookshelf", rng_furn.uniform(280, 360), np.full(3, rng_furn.uniform(0.85, 1.0)), True))
+            idx = [bld.add(lo, hi, mats, kind, item=len(items))
+                   for lo, hi, mats in _item_boxes(kind, fp, h, mat, front, _FRONT_FACE.get(side, 0), height)]
+            items.append({"kind": kind, "room": ri, "boxes": idx, "along": along, "side": side, "fp": fp})
+            break
+    return placed
+
+
+def _place_posters(bld: _Builder, M: _Materials, rng_furn, knobs: dict, interior, sides: dict, placed: list,
+                   height: float):
+    """Posters (and whiteboards) on the walls of a room with this interior, clear of its openings (sides) and of
+    the along-wall furniture placed in it."""
+    ix0, iy0, ix1, iy1 = interior
+    perim = 2 * ((ix1 - ix0) + (iy1 - iy0))
+    n_posters = rng_furn.poisson(perim * knobs["poster_density"])
+    taken = {s: [] for s in range(4)}
+    for _ in range(n_posters):
+        tpl = M.pick("poster", lambda: (
+            POSTERS[int(rng_furn.integers(len(POSTERS)))] if rng_furn.random() > 0.12 else "whiteboard",
+            rng_furn.uniform(0.5, 1.2), rng_furn.uniform(0.5, 1.0)))
+        tex, pw, ph = tpl
+        if tex == "whiteboard":
+            pw, ph = 1.6, 1.0
+        for _try in range(10):
+            side = int(rng_furn.integers(4))
+            lo_s, hi_s = (iy0, iy1) if side < 2 else (ix0, ix1)
+            if hi_s - lo_s < pw + 0.4:
+                continue
+            s0 = rng_furn.uniform(lo_s + 0.2, hi_s - 0.2 - pw)
+            z0 = rng_furn.uniform(1.0, 1.3) if tex == "whiteboard" else rng_furn.uniform(1.55, 1.75) - ph / 2
+            z1 = z0 + ph
+            if z1 > height - 0.15:
+                continue
+            blocked = any(s0 - 0.1 < b and a < s0 + pw + 0.1 for a, b, *_ in sides[side])
+            blocked |= any(s0 - 0.1 < b and a < s0 + pw + 0.1 for a, b in taken[side])
+            blocked |= any(q[2] and q[3] == side and q[4] < s0 + pw and s0 < q[5] and q[6] > z0 - 0.1
+                           for q in placed)
+            if blocked:
+                continue
+            taken[side].append((s0, s0 + pw))
+            fp = _side_rect(interior, side, s0, s0 + pw, 0.015)
+            lo, hi = np.array([fp[0], fp[1], z0]), np.array([fp[2], fp[3], z1])
+            face = _FRONT_FACE[side]
+            edge = M.add("plaster", 150.0, np.full(3, 0.95), False)
+            mats = np.full(6, edge)
+            if tex == "whiteboard":
+                mats[face] = M.add("plaster", 200.0, np.full(3, 1.0), False)
+            else:
+                mats[face] = M.fit(tex, face, lo, hi, np.full(3, 1.0))
+            bld.add(lo, hi, mats, "poster")
+            break
+
+
+def _furnish(bld: _Builder, M: _Materials, rng_mat, rng_furn, knobs: dict, style: dict, rooms, walls,
+             height: float) -> list:
+    """Furniture and posters, room by room, into bld; returns the furniture items
+    [dict(kind, room, boxes, along, side, fp)] (``boxes``: their indices in bld)."""
     weights = {"shelf": 2, "cabinet": 2, "desk": 1.5, "table": 1.5, "crate": 1,
                "pillar": 0.7 if style["pillars"] else 0}
     names = list(weights)
     p = np.array([weights[k] for k in names], np.float64)
     items = []  # dict(kind, room, boxes idx, along, side, fp)
     for ri, r in enumerate(rooms):
-        interior = r["interior"]
-        ix0, iy0, ix1, iy1 = interior
-        area = (ix1 - ix0) * (iy1 - iy0)
         sides = _side_info(walls, ri, rooms)
-        forbidden = []  # (rect, max_height_allowed)
-        for side, ops in sides.items():
-            for s0, s1, z0, z1, kind in ops:
-                if kind == "door":
-                    forbidden.append((_side_rect(interior, side, s0 - 0.3, s1 + 0.3, 1.3), 0.0))
-                else:
-                    forbidden.append((_side_rect(interior, side, s0, s1, 0.8), z0 - 0.05))
-        placed = []  # (rect, gap, along, side, s0, s1, h)
-        density = knobs["furniture_density"] * (0.5 if r["kind"] == "corridor" else 1.0)
-        n_items = int(np.clip(rng_furn.poisson(area * density), 1 if area > 6 else 0, 14))
-        for _ in range(n_items):
-            kind = names[int(rng_furn.choice(len(names), p=p / p.sum()))]
-            if r["kind"] == "corridor" and kind in ("table", "pillar", "desk"):
-                kind = "cabinet"
-            if kind == "pillar" and area < 30:
-                kind = "crate"
-            along, wr, dr, hr = _ITEMS[kind]
-            for _try in range(30):
-                w, d = rng_furn.uniform(*wr), rng_furn.uniform(*dr)
-                h = height if kind == "pillar" else rng_furn.uniform(*hr)
-                if along:
-                    side = int(rng_furn.integers(4))
-                    lo_s, hi_s = (iy0, iy1) if side < 2 else (ix0, ix1)
-                    if hi_s - lo_s < w + 0.1:
-                        continue
-                    s0 = rng_furn.uniform(lo_s + 0.02, hi_s - 0.02 - w)
-                    fp = _side_rect(interior, side, s0, s0 + w, d)
-                    gap = 0.1
-                else:
-                    side, s0 = -1, 0.0
-                    if kind == "table" and rng_furn.random() < 0.5:
-                        w, d = d, w
-                    m = 0.7
-                    if ix1 - ix0 < w + 2 * m or iy1 - iy0 < d + 2 * m:
-                        continue
-                    cx = rng_furn.uniform(ix0 + m + w / 2, ix1 - m - w / 2)
-                    cy = rng_furn.uniform(iy0 + m + d / 2, iy1 - m - d / 2)
-                    fp = (cx - w / 2, cy - d / 2, cx + w / 2, cy + d / 2)
-                    gap = 0.7
-                if any(_rect_gap(fp, q[0]) < max(gap, q[1]) for q in placed):
-                    continue
-                if any(_rect_gap(fp, f) < 0 and h > hmax for f, hmax in forbidden):
-                    continue
-                placed.append((fp, gap, along, side, s0, s0 + w, h))
-                mat = M.pick(f"furniture:{kind}", new_furniture)
-                front = None
-                if kind == "shelf":
-                    front = M.pick("furniture:bookshelf", lambda: M.add(
-                        "bookshelf", rng_furn.uniform(280, 360), np.full(3, rng_furn.uniform(0.85, 1.0)), True))
-                idx = [bld.add(lo, hi, mats, kind, item=len(items))
-                       for lo, hi, mats in _item_boxes(kind, fp, h, mat, front, _FRONT_FACE.get(side, 0), height)]
-                items.append({"kind": kind, "room": ri, "boxes": idx, "along": along, "side": side, "fp": fp})
-                break
-        # Posters (and whiteboards) on the walls.
-        perim = 2 * ((ix1 - ix0) + (iy1 - iy0))
-        n_posters = rng_furn.poisson(perim * knobs["poster_density"])
-        taken = {s: [] for s in range(4)}
-        for _ in range(n_posters):
-            tpl = M.pick("poster", lambda: (
-                POSTERS[int(rng_furn.integers(len(POSTERS)))] if rng_furn.random() > 0.12 else "whiteboard",
-                rng_furn.uniform(0.5, 1.2), rng_furn.uniform(0.5, 1.0)))
-            tex, pw, ph = tpl
-            if tex == "whiteboard":
-                pw, ph = 1.6, 1.0
-            for _try in range(10):
-                side = int(rng_furn.integers(4))
-                lo_s, hi_s = (iy0, iy1) if side < 2 else (ix0, ix1)
-                if hi_s - lo_s < pw + 0.4:
-                    continue
-                s0 = rng_furn.uniform(lo_s + 0.2, hi_s - 0.2 - pw)
-                z0 = rng_furn.uniform(1.0, 1.3) if tex == "whiteboard" else rng_furn.uniform(1.55, 1.75) - ph / 2
-                z1 = z0 + ph
-                if z1 > height - 0.15:
-                    continue
-                blocked = any(s0 - 0.1 < b and a < s0 + pw + 0.1 for a, b, *_ in sides[side])
-                blocked |= any(s0 - 0.1 < b and a < s0 + pw + 0.1 for a, b in taken[side])
-                blocked |= any(q[2] and q[3] == side and q[4] < s0 + pw and s0 < q[5] and q[6] > z0 - 0.1
-                               for q in placed)
-                if blocked:
-                    continue
-                taken[side].append((s0, s0 + pw))
-                fp = _side_rect(interior, side, s0, s0 + pw, 0.015)
-                lo, hi = np.array([fp[0], fp[1], z0]), np.array([fp[2], fp[3], z1])
-                face = _FRONT_FACE[side]
-                edge = M.add("plaster", 150.0, np.full(3, 0.95), False)
-                mats = np.full(6, edge)
-                if tex == "whiteboard":
-                    mats[face] = M.add("plaster", 200.0, np.full(3, 1.0), False)
-                else:
-                    mats[face] = M.fit(tex, face, lo, hi, np.full(3, 1.0))
-                bld.add(lo, hi, mats, "poster")
-                break
+        placed = _place_furniture(bld, M, rng_mat, rng_furn, knobs, rooms, ri, sides, names, p, items, height)
+        _place_posters(bld, M, rng_furn, knobs, r["interior"], sides, placed, height)
+    return items
 
-    lo, hi = np.array(bld.lo), np.array(bld.hi)
-    mat = np.array(bld.mat)
-    item = np.array(bld.item, np.int64)
-    active = np.ones(len(lo), bool)
 
-    # Query-time world: some furniture moved / rotated / removed, some added.
+def _move_furniture(rng_move, knobs: dict, rooms, items: list, lo, hi, mat, active):
+    """The query-time world's box arrays (lo, hi, mat, active): some furniture moved, rotated or removed."""
     lo_m, hi_m, mat_m, act_m = lo.copy(), hi.copy(), mat.copy(), active.copy()
     rot_perm = np.array([3, 2, 0, 1, 4, 5])  # new face f takes the material of old face rot_perm[f]
     for it in items:
@@ -419,6 +432,11 @@ def _build_scene(knobs: dict, seed: int, name: str, style: dict, n_rooms: int) -
         delta = np.clip(delta, np.array([ix0, iy0]) - blo, np.array([ix1, iy1]) - bhi)
         lo_m[idx, :2] += delta
         hi_m[idx, :2] += delta
+    return lo_m, hi_m, mat_m, act_m
+
+
+def _added_furniture(M: _Materials, rng_move, knobs: dict, rooms) -> list:
+    """Items that appear for the queries (``furniture_added`` per room): [(lo (3,), hi (3,), material)]."""
     added = []
     for ri, r in enumerate(rooms):
         if rng_move.random() >= knobs["furniture_added"]:
@@ -432,6 +450,56 @@ def _build_scene(knobs: dict, seed: int, name: str, style: dict, n_rooms: int) -
         tex = FURNITURE_TEXTURES[int(rng_move.integers(len(FURNITURE_TEXTURES)))]
         m_new = M.add(tex, rng_move.uniform(*TEX_SCALE.get(tex, DEFAULT_TEX_SCALE)), _tint_for(rng_move, tex), True)
         added.append(((cx - w / 2, cy - d / 2, 0.0), (cx + w / 2, cy + d / 2, h), m_new))
+    return added
+
+
+def _ceiling_lights(rng_light, rooms, height: float):
+    """Ceiling lights: each lights its own room only, with a per-room power.
+    Returns lights [(x, y, z)], light_room [room index], light_power [float]."""
+    lights, light_room, light_power = [], [], []
+    for ri, r in enumerate(rooms):
+        x0, y0, x1, y1 = r["interior"]
+        nx, ny = max(1, int(round((x1 - x0) / 4.5))), max(1, int(round((y1 - y0) / 4.5)))
+        power = rng_light.uniform(0.75, 1.15)
+        for i in range(nx):
+            for j in range(ny):
+                lights.append((x0 + (i + 0.5) * (x1 - x0) / nx, y0 + (j + 0.5) * (y1 - y0) / ny, height - 0.05))
+                light_room.append(ri)
+                light_power.append(power)
+    return lights, light_room, light_power
+
+
+def _build_scene(knobs: dict, seed: int, name: str, style: dict, n_rooms: int) -> Scene:
+    """The boxes, materials and lights of one floor (or ScanNet building) named ``name``, in the scans' world
+    and in the queries' (furniture moved); no scans yet. Each purpose draws from its own seeded stream."""
+    rng_layout = _rng(seed, name, "layout")
+    rng_mat = _rng(seed, name, "materials")
+    rng_furn = _rng(seed, name, "furniture")
+    rng_move = _rng(seed, name, "moved")
+    height = float(style["height"])
+    rooms, walls = _layout(rng_layout, style, n_rooms)
+    _add_openings(rng_layout, walls, rooms, style, knobs, height)
+
+    repeat_floor = "scannet" if name.startswith("scannet-") else name  # training scenes share one entry
+    M = _Materials(rng_mat, per_floor(knobs["texture_repeat_prob"], repeat_floor))
+    outer_mat, room_mats, floor_mats, ceil_mats = _room_materials(M, rng_mat, knobs, rooms)
+
+    bld = _Builder()
+    for ri, r in enumerate(rooms):
+        x0, y0, x1, y1 = r["rect"]
+        bld.add((x0, y0, -SLAB_T), (x1, y1, 0.0), floor_mats[ri], "floor")
+        bld.add((x0, y0, height), (x1, y1, height + SLAB_T), ceil_mats[ri], "ceiling")
+    _wall_boxes(bld, walls, rooms, room_mats, outer_mat, height)
+    items = _furnish(bld, M, rng_mat, rng_furn, knobs, style, rooms, walls, height)
+
+    lo, hi = np.array(bld.lo), np.array(bld.hi)
+    mat = np.array(bld.mat)
+    item = np.array(bld.item, np.int64)
+    active = np.ones(len(lo), bool)
+
+    # Query-time world: some furniture moved / rotated / removed, some added.
+    lo_m, hi_m, mat_m, act_m = _move_furniture(rng_move, knobs, rooms, items, lo, hi, mat, active)
+    added = _added_furniture(M, rng_move, knobs, rooms)
     if added:
         a_lo = np.array([a[0] for a in added])
         a_hi = np.array([a[1] for a in added])
@@ -445,18 +513,7 @@ def _build_scene(knobs: dict, seed: int, name: str, style: dict, n_rooms: int) -
         item = np.concatenate([item, np.arange(len(items), len(items) + len(added))])
         bld.kind += ["added"] * len(added)
 
-    # Ceiling lights: each lights its own room only, with a per-room power.
-    rng_light = _rng(seed, name, "lights")
-    lights, light_room, light_power = [], [], []
-    for ri, r in enumerate(rooms):
-        x0, y0, x1, y1 = r["interior"]
-        nx, ny = max(1, int(round((x1 - x0) / 4.5))), max(1, int(round((y1 - y0) / 4.5)))
-        power = rng_light.uniform(0.75, 1.15)
-        for i in range(nx):
-            for j in range(ny):
-                lights.append((x0 + (i + 0.5) * (x1 - x0) / nx, y0 + (j + 0.5) * (y1 - y0) / ny, height - 0.05))
-                light_room.append(ri)
-                light_power.append(power)
+    lights, light_room, light_power = _ceiling_lights(_rng(seed, name, "lights"), rooms, height)
 
     return Scene(name=name, preset=knobs, seed=seed, style=style, height=height, rooms=rooms, walls=walls,
                  lo=lo, hi=hi, mat=mat, active=active,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 from hloc_rendernet import (evaluate, extract_features, extract_global, hloc_plugin, localize, logger, match_features,
@@ -29,6 +30,17 @@ DEFAULTS = {
     "matcher": "NN-mutual",
     "num_retrieved": 40,  # the paper's and hloc's InLoc setting
 }
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """What :func:`run` made: ``files`` (the real database's hloc files: ``features``, ``global_features``,
+    ``global_model`` (its fitted model), ``pairs``, ``matches`` and the Baseline's ``results``; the settings
+    ``local``, ``global``, ``matcher``, ``num_retrieved``; ``db_names``, ``query_names``), and ``evaluation``
+    (:func:`hloc_rendernet.evaluate.main`'s, None without ground truth)."""
+
+    files: dict
+    evaluation: dict | None
 
 
 def find_gt(dataset_dir: Path, gt: Path | None) -> Path | None:
@@ -75,8 +87,9 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = D
         global_: str = DEFAULTS["global"], matcher: str = DEFAULTS["matcher"],
         num_retrieved: int = DEFAULTS["num_retrieved"], resize_max: int | None = None,
         row: str = "Baseline", backend: str | None = "auto", thresholds: str = evaluate.DEFAULT_THRESHOLDS,
-        strict: bool = False, overwrite: bool = False) -> dict | None:
-    """Run the baseline; returns the evaluation (None without ground truth).
+        strict: bool = False, overwrite: bool = False) -> Baseline:
+    """Run the baseline; returns its files and evaluation (:class:`Baseline`; the evaluation None without ground
+    truth), so that the RenderNet pipeline builds on these files without running a step again.
 
     resize_max: override the local features' resize (images larger than this are downscaled);
     choose it so that the queries' focal length in pixels is close to the database images'.
@@ -113,11 +126,15 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = D
     else:
         steps.localize_baseline(dataset_dir, pairs, features, matches, results, dataset=dataset, conf=loc_conf,
                                 overwrite=overwrite)
+    files = {"features": Path(features), "global_features": Path(global_feats),
+             "global_model": extract_global.model_path_of(global_feats), "pairs": pairs, "matches": Path(matches),
+             "results": results, "db_names": db_names, "query_names": query_names, "local": local,
+             "global": global_, "matcher": matcher, "num_retrieved": num_retrieved}
     if gt is None:
         logger.info("No ground truth: submit %s to visuallocalization.net.", results)
-        return None
-    return evaluate.main(results, gt, name=row, json_path=outputs / "eval.json", thresholds=thresholds,
-                         strict=strict, overwrite=overwrite)
+        return Baseline(files, None)
+    return Baseline(files, evaluate.main(results, gt, name=row, json_path=outputs / "eval.json",
+                                         thresholds=thresholds, strict=strict, overwrite=overwrite))
 
 
 def add_arguments(parser: argparse.ArgumentParser, outputs_required: bool = True) -> argparse.ArgumentParser:

@@ -369,12 +369,14 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
         provenance.prepare(outputs / "fig4.png", figures.record(row_dir(outputs, "VA (RenderNet)"), gt, thresholds),
                            overwrite, "figure")
     results = {}
-    if "Baseline" in rows:
-        results["Baseline"] = inloc.run(dataset_dir, outputs, gt, row="Baseline", backend=backend,
-                                        thresholds=thresholds, strict=strict, overwrite=overwrite, **inloc_kwargs)
+    baseline = inloc.run(dataset_dir, outputs, gt, row="Baseline", backend=backend, thresholds=thresholds,
+                         strict=strict, overwrite=overwrite, **inloc_kwargs) if "Baseline" in rows else None
     dataset = InLocDataset(dataset_dir, cache_dir=outputs)
-    files = database_files(dataset, outputs, **{k: v for k, v in inloc_kwargs.items() if v is not None},
-                           overwrite=overwrite)
+    if baseline is not None:  # the other rows build on its files
+        results["Baseline"], files = baseline.evaluation, baseline.files
+    else:
+        files = database_files(dataset, outputs, **{k: v for k, v in inloc_kwargs.items() if v is not None},
+                               overwrite=overwrite)
     need = {ROWS[r].checkpoint for r in rows if ROWS[r].kind == "va"}
     checkpoints = dict(checkpoints or {})
     missing = tuple(sorted(need - set(checkpoints)))

@@ -53,7 +53,7 @@ def run(preset: str = "demo", seed: int = 0, outputs: Path | None = None, data: 
     synthetic.main(data, preset=preset, seed=seed)
     settings = {**SETTINGS.get(preset, {}), **{k: v for k, v in inloc_kwargs.items() if v is not None}}
     if tuple(rows) == ("Baseline",):
-        return {"Baseline": inloc.run(data, outputs, overwrite=overwrite, **settings)}
+        return {"Baseline": inloc.run(data, outputs, overwrite=overwrite, **settings).evaluation}
     return rendernet.run(data, outputs, rows=rows, train_overrides=TRAIN.get(preset), overwrite=overwrite, **settings)
 
 

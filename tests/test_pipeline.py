@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import cv2
 import h5py
@@ -24,7 +25,8 @@ def baseline(tiny_baseline_of):
 
 
 def test_pipeline_writes_hloc_files_and_eval(baseline, tiny):
-    outputs, res = baseline
+    outputs, run = baseline
+    res = run.evaluation
     data = json.loads((outputs / "eval.json").read_text())
     assert set(data["Baseline"]) >= {"DUC1", "DUC2", "all"}
     assert all(len(data["Baseline"][k]) == 3 for k in ("DUC1", "DUC2", "all"))
@@ -41,6 +43,12 @@ def test_pipeline_writes_hloc_files_and_eval(baseline, tiny):
     logs = json.loads(next(outputs.glob("*_baseline.txt_logs.json")).read_text())
     assert set(logs["loc"]) == set(dataset.query_names())
     assert res["all"]["num_queries"] == len(dataset.query_names())
+    # the files the RenderNet pipeline builds on, returned by the run
+    assert {k: run.files[k] for k in ("features", "matches", "results")} == {
+        "features": features, "matches": next(outputs.glob("matches-*.h5")),
+        "results": next(outputs.glob("*_baseline.txt"))}
+    assert all(Path(run.files[k]).is_file() for k in ("global_features", "global_model", "pairs"))
+    assert run.files["query_names"] == dataset.query_names() and run.files["db_names"] == dataset.database_names()
 
 
 @pytest.mark.slow
@@ -59,7 +67,7 @@ def test_query_at_a_cutout_pose_is_localized(tiny, tmp_path):
     io.write_poses(root / "query_poses.txt", {query.split("/")[-1]: T_true})
     # (the baseline's database files are not copied in: they record the other dataset root, and the pipeline
     # refuses files made for another dataset)
-    res = inloc_pipeline.run(root, tmp_path / "out", **{**TINY_SETTINGS, "num_retrieved": 3})
+    res = inloc_pipeline.run(root, tmp_path / "out", **{**TINY_SETTINGS, "num_retrieved": 3}).evaluation
     results = io.read_poses(next((tmp_path / "out").glob("*_baseline.txt")))
     dt, dr = pose_error(results["DUC1_IMG_9999.JPG"], T_true)
     assert dt < 0.05 and dr < 1.0, (dt, dr)

@@ -2,7 +2,7 @@
 
 On an outputs folder of :mod:`pipelines.inloc` (or ``pipelines.synthetic``), the Baseline's features file and
 retrieval pairs (named by its results' logs) are reused; for each query of a seeded subset, its pairs are matched
-and the query localized by each backend in turn (:func:`hloc_rendernet.hloc_plugin.get_steps`: ``own``, this
+and the query localized by each backend in turn (:func:`hloc_rendernet.backends.get_steps`: ``own``, this
 package's match_features + localize; ``hloc``, hloc's match_features + localize_inloc with our confs registered),
 the order rotating from query to query, into a scratch folder. Extraction and retrieval are not timed: both
 backends read the same files. Database-side work (our per-database keypoint 3D, built once) is done before the
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hloc_rendernet import hloc_plugin, logger
+from hloc_rendernet import backends, logger
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.geometry import pose_error
 from hloc_rendernet.io import parse_retrieval, read_poses, write_pairs
@@ -55,7 +55,7 @@ def run(outputs: Path, dataset_dir: Path, num_queries: int = 8, seed: int = 0, t
     chosen = [queries[i] for i in sorted(rng.choice(len(queries), min(num_queries + 1, len(queries)),
                                                     replace=False))]
     dataset = InLocDataset(dataset_dir, cache_dir=outputs)
-    steps = {b: hloc_plugin.get_steps(b) for b in BACKENDS}
+    steps = {b: backends.get_steps(b) for b in BACKENDS}
     work = Path(scratch or tempfile.mkdtemp(prefix="bench-backends-"))
     work.mkdir(parents=True, exist_ok=True)
     times = {b: [] for b in BACKENDS}

@@ -6,7 +6,7 @@ otherwise a results file for visuallocalization.net.
 
     python -m pipelines.inloc --dataset DIR --outputs OUT [--gt FILE] [--backend auto|hloc|own]
 
-Backends (:func:`hloc_rendernet.hloc_plugin.get_steps`): ``hloc`` runs hloc's own extract_features,
+Backends (:func:`hloc_rendernet.backends.get_steps`): ``hloc`` runs hloc's own extract_features,
 pairs_from_retrieval, match_features and localize_inloc (the stock baseline) with our confs registered;
 ``own`` runs this package's equivalents, which write the same files; ``auto`` (default) is hloc where
 it is importable.
@@ -18,7 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
-from hloc_rendernet import (evaluate, extract_features, extract_global, hloc_plugin, localize, logger, match_features,
+from hloc_rendernet import (backends, evaluate, extract_features, extract_global, localize, logger, match_features,
                             provenance)
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import parse_retrieval
@@ -87,7 +87,7 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = D
     """
     dataset_dir, outputs = Path(dataset_dir), Path(outputs)
     outputs.mkdir(parents=True, exist_ok=True)
-    steps = hloc_plugin.get_steps(backend or "auto")
+    steps = backends.get_steps(backend or "auto")
     dataset = InLocDataset(dataset_dir, cache_dir=outputs)
     db_names, query_names = dataset.database_names(), dataset.query_names()
     logger.info("%d database images, %d queries in %s; %s steps.", len(db_names), len(query_names), dataset_dir,
@@ -131,7 +131,7 @@ def add_arguments(parser: argparse.ArgumentParser, outputs_required: bool = True
                         help=f"matcher conf (ours: {', '.join(sorted(match_features.confs))})")
     parser.add_argument("--num_retrieved", type=int, default=DEFAULTS["num_retrieved"])
     parser.add_argument("--resize_max", type=int, help="override the local features' resize_max")
-    parser.add_argument("--backend", choices=hloc_plugin.BACKENDS,
+    parser.add_argument("--backend", choices=backends.BACKENDS,
                         help="hloc's own steps, ours, or auto (default): hloc where it is importable")
     parser.add_argument("--thresholds", choices=sorted(evaluate.THRESHOLD_SETS), default=evaluate.DEFAULT_THRESHOLDS,
                         help="inloc: InLoc's (0.25 m, 10°) / (0.5 m, 10°) / (1 m, 10°) (default); paper: the "

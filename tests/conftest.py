@@ -108,12 +108,12 @@ def tiny_baseline_of(tmp_path_factory, tiny):
     session. Read only: a test that writes into it copies it first (copy_outputs). Our steps decode the queries
     exactly here, as hloc does, so that the backends' files agree (test_hloc_plugin); the default reduced JPEG
     decoding, which hloc lacks, is tested against the exact path in test_fast_decode."""
-    from hloc_rendernet import extract_features, hloc_plugin
+    from hloc_rendernet import backends, extract_features
     from pipelines import inloc as inloc_pipeline
     made = {}
 
     def get(backend: str = "auto"):
-        backend = hloc_plugin.resolve_backend(backend)
+        backend = backends.resolve_backend(backend)
         if backend not in made:
             out = tmp_path_factory.mktemp(f"baseline-{backend}")
             threads = torch.get_num_threads()

@@ -1,4 +1,4 @@
-"""hloc_plugin: registration into an installed hloc, and both backends agreeing on the `tiny` preset.
+"""hloc_plugin's registration into an installed hloc, and both backends (backends.py) agreeing on the `tiny` preset.
 
 The tests that need hloc skip, saying why, where it is not installed (it is on no package registry);
 the error raised without hloc is tested everywhere.
@@ -15,7 +15,7 @@ import pycolmap
 import pytest
 import torch
 
-from hloc_rendernet import hloc_plugin, io, localize
+from hloc_rendernet import backends, hloc_plugin, io, localize
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.geometry import pose_error
 
@@ -48,12 +48,12 @@ def test_clear_error_without_hloc(no_hloc):
     with pytest.raises(ImportError, match="hloc is not installed.*Hierarchical-Localization.*backend='own'"):
         hloc_plugin.register()
     with pytest.raises(ImportError, match="hloc is not installed"):
-        hloc_plugin.get_steps("hloc")
+        backends.get_steps("hloc")
     assert not hloc_plugin.hloc_available()
-    assert hloc_plugin.resolve_backend("auto") == "own"
-    assert hloc_plugin.get_steps("auto").backend == "own"
+    assert backends.resolve_backend("auto") == "own"
+    assert backends.get_steps("auto").backend == "own"
     with pytest.raises(ValueError, match="Unknown backend"):
-        hloc_plugin.get_steps("colmap")
+        backends.get_steps("colmap")
 
 
 def test_clear_error_with_too_old_hloc(monkeypatch):
@@ -68,12 +68,12 @@ def test_clear_error_with_too_old_hloc(monkeypatch):
                        match=r"hloc 1.5 .* lacks hloc.extract_features.confs, hloc.pairs_from_retrieval, "
                              r"hloc.localize_inloc, hloc.utils.base_model.dynamic_load, hloc.extractors"):
         hloc_plugin.register()
-    assert hloc_plugin.get_steps("auto").backend == "own"
+    assert backends.get_steps("auto").backend == "own"
 
 
 def test_both_backends_have_the_same_signatures():
     for step in ("extract_local", "extract_global", "pairs", "match", "localize"):
-        own, hloc = getattr(hloc_plugin, f"_own_{step}"), getattr(hloc_plugin, f"_hloc_{step}")
+        own, hloc = getattr(backends, f"_own_{step}"), getattr(backends, f"_hloc_{step}")
         assert inspect.signature(own) == inspect.signature(hloc), step
 
 
@@ -173,8 +173,8 @@ def test_same_global_descriptors_and_pairs(runs, tmp_path):
     queries = [n for n in names if n.startswith("query/")]
     db = [n for n in names if not n.startswith("query/")]
     for backend in ("own", "hloc"):
-        hloc_plugin.get_steps(backend).pairs_from_retrieval(own, tmp_path / f"{backend}.txt", 10, query_list=queries,
-                                                            db_list=db)
+        backends.get_steps(backend).pairs_from_retrieval(own, tmp_path / f"{backend}.txt", 10, query_list=queries,
+                                                         db_list=db)
     assert io.parse_pairs(tmp_path / "own.txt") == io.parse_pairs(tmp_path / "hloc.txt")
     assert io.parse_pairs(the(runs["own"], "pairs-*.txt")) == io.parse_pairs(the(runs["hloc"], "pairs-*.txt"))
 
@@ -191,8 +191,8 @@ def test_same_matches_for_the_same_matcher(runs, tmp_path):
     got = matches0(the(runs["hloc"], "matches-*.h5"))
     assert got.keys() == ours.keys() and all(np.array_equal(got[k], ours[k]) for k in ours)
     # hloc's own NN-mutual: nearly the same ...
-    stock = matches0(hloc_plugin.get_steps("hloc").match("hloc:NN-mutual", pairs, features,
-                                                         matches=tmp_path / "stock.h5"))
+    stock = matches0(backends.get_steps("hloc").match("hloc:NN-mutual", pairs, features,
+                                                      matches=tmp_path / "stock.h5"))
     assert stock.keys() == ours.keys()
     same = sum(int((stock[k] == ours[k]).sum()) for k in ours) / sum(len(v) for v in ours.values())
     assert same > 0.99, same
@@ -206,7 +206,7 @@ def test_same_matches_for_the_same_matcher(runs, tmp_path):
     # LighterGlue, registered under its own name in hloc's confs
     subset = tmp_path / "pairs-lg.txt"
     io.write_pairs(subset, io.parse_pairs(pairs)[:6])
-    lg = {b: matches0(hloc_plugin.get_steps(b).match("lighterglue", subset, features, matches=tmp_path / f"lg-{b}.h5"))
+    lg = {b: matches0(backends.get_steps(b).match("lighterglue", subset, features, matches=tmp_path / f"lg-{b}.h5"))
           for b in ("own", "hloc")}
     assert lg["own"].keys() == lg["hloc"].keys() and all(np.array_equal(lg["own"][k], lg["hloc"][k]) for k in lg["own"])
 
@@ -236,7 +236,7 @@ def test_poses_agree_with_localize_inloc(runs, tiny, tmp_path, monkeypatch):
     d = runs["own"]
     files = (the(d, "pairs-*.txt"), the(d, "feats-*.h5"), the(d, "matches-*.h5"))
     dataset = InLocDataset(tiny, cache_dir=d)
-    hl = hloc_plugin.get_steps("hloc").localize_baseline(tiny, *files, tmp_path / "hloc.txt", dataset=dataset)
+    hl = backends.get_steps("hloc").localize_baseline(tiny, *files, tmp_path / "hloc.txt", dataset=dataset)
     assert (tmp_path / "hloc.txt_logs.pkl").exists()  # localize_inloc's run, not the fallback
     assert localize_inloc.pycolmap is pycolmap  # the seed was given for the call only
     hloc_logs = json.loads((tmp_path / "hloc.txt_logs.json").read_text())["loc"]

@@ -105,9 +105,10 @@ def tiny(tiny_dataset_of):
 def tiny_baseline_of(tmp_path_factory, tiny):
     """tiny_baseline_of(backend): (the outputs folder, the :class:`pipelines.inloc.Baseline` returned) of
     pipelines.inloc.run on the tiny dataset (TINY_SETTINGS) with that backend ('auto': hloc's steps where hloc is
-    installed, as the pipelines run by default), run once a session. Read only: a test that writes into it copies it first (copy_outputs). Our steps decode the queries
-    exactly here, as hloc does, so that the backends' files agree (test_hloc_plugin); the default reduced JPEG
-    decoding, which hloc lacks, is tested against the exact path in test_fast_decode."""
+    installed, as the pipelines run by default), run once a session. Read only: a test that writes into it copies
+    it first (copy_outputs). Our steps decode the queries exactly here, as hloc does, so that the backends' files
+    agree (test_hloc_plugin); the default reduced JPEG decoding, which hloc lacks, is tested against the exact path
+    in test_fast_decode."""
     from hloc_rendernet import backends, extract_features
     from pipelines import inloc as inloc_pipeline
     made = {}

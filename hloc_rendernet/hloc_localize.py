@@ -76,6 +76,11 @@ class _SeededPycolmap(types.ModuleType):
         return options
 
 
+def _carry(paths: list[Path], record: dict) -> bool:
+    """Whether every one of ``paths`` exists and carries ``record`` (provenance)."""
+    return all(p.exists() and provenance.same(provenance.read_record(p) or {}, record) for p in paths)
+
+
 def _hloc_localize(dataset_dir, retrieval, features, matches, results, skip_matches=None, dataset=None, conf=None,
                    overwrite=False):
     """hloc's localize_inloc (the stock baseline), which reads the InLoc files itself; it writes
@@ -87,7 +92,8 @@ def _hloc_localize(dataset_dir, retrieval, features, matches, results, skip_matc
 
     Falls back to our localize (with a warning) where localize_inloc would be wrong or crash: a query
     camera other than its fixed iPhone 7 one, or a query it cannot localize (no retrieved view with
-    skip_matches matches, PnP failure, a keypoint on the image border)."""
+    skip_matches matches, PnP failure, a keypoint on the image border). Files of an earlier run of the same
+    conf and inputs, localize_inloc's or the fallback's, are reused (as our localize reuses its own)."""
     from hloc import localize_inloc
     conf = {**localize.confs["inloc"], **(conf or {})}
     if skip_matches is None:
@@ -99,7 +105,16 @@ def _hloc_localize(dataset_dir, retrieval, features, matches, results, skip_matc
     rec = localize.record(getattr(dataset, "root", dataset_dir), retrieval, features, matches,
                           {**conf, "skip_matches": skip_matches}, backend="hloc")
     written = [Path(results), Path(f"{results}_logs.json"), Path(f"{results}_logs.pkl")]
-    provenance.prepare_all(written, rec, overwrite, "results file")
+    own = localize.record(getattr(dataset, "root", dataset_dir), retrieval, features, matches,
+                          {**conf, "skip_matches": skip_matches})  # what the fallback below records
+    if not overwrite and not written[2].exists() and _carry(written[:2], own):
+        # an earlier run of these inputs fell back to our localize, which reuses its files itself
+        return localize.main(dataset_dir, retrieval, features, matches, results, skip_matches, conf=conf,
+                             dataset=dataset)
+    if provenance.prepare_all(written, rec, overwrite, "results file") == "reuse":
+        logger.info("Reusing %s and its logs (localize_inloc on the same conf and inputs; pass overwrite to "
+                    "localize again).", results)
+        return Path(results)
     reason = _inloc_camera_mismatch(dataset, list(parse_retrieval(retrieval)))
     if reason is None:
         stock = localize_inloc.pycolmap

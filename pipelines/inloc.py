@@ -15,14 +15,11 @@ it is importable.
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from hloc_rendernet import (backends, evaluate, extract_features, extract_global, localize, logger, match_features,
-                            provenance)
+from hloc_rendernet import backends, evaluate, extract_features, extract_global, logger, match_features
 from hloc_rendernet.datasets.inloc import InLocDataset
-from hloc_rendernet.io import parse_retrieval
 
 DEFAULTS = {
     "local": "xfeat",
@@ -51,24 +48,6 @@ def find_gt(dataset_dir: Path, gt: Path | None) -> Path | None:
         return Path(gt)
     candidate = Path(dataset_dir) / "query_poses.txt"
     return candidate if candidate.exists() else None
-
-
-def localized_already(results: Path, pairs: Path, features: Path, matches: Path, record: dict | None = None) -> bool:
-    """Whether ``results`` and its JSON logs exist, carry ``record`` (their provenance: the same pairs, features,
-    matches and conf) and cover every query of ``pairs``: the baseline is then reused."""
-    logs_path = Path(f"{results}_logs.json")
-    if not (Path(results).exists() and logs_path.exists()):
-        return False
-    if record is not None and not all(provenance.read_record(p) is not None
-                                      and provenance.same(provenance.read_record(p), record)
-                                      for p in (Path(results), logs_path)):
-        return False
-    try:
-        logs = json.loads(logs_path.read_text())
-    except ValueError:
-        return False
-    return (logs.get("features"), logs.get("matches")) == (str(features), str(matches)) \
-        and set(logs.get("loc", {})) == set(parse_retrieval(pairs))
 
 
 def local_conf(local: str, resize_max: int | None = None, backend: str = "own") -> dict:
@@ -118,14 +97,8 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = D
     matches = steps.match(matcher, pairs, features, outputs,
                           matches=outputs / f"matches-{local}-{matcher}_{pairs.stem}.h5", overwrite=overwrite)
     results = outputs / f"InLoc_hloc-rendernet_{local}_{matcher}_{global_}{num_retrieved}_baseline.txt"
-    loc_conf = {"fallback_to_retrieved": gt is None}
-    record = localize.record(dataset_dir, pairs, features, matches, {**localize.confs["inloc"], **loc_conf}) \
-        if steps.backend == "own" else None
-    if not overwrite and localized_already(results, pairs, features, matches, record):  # overwrite: redone
-        logger.info("Reusing %s: it localizes every query of %s with the same inputs.", results, pairs)
-    else:
-        steps.localize_baseline(dataset_dir, pairs, features, matches, results, dataset=dataset, conf=loc_conf,
-                                overwrite=overwrite)
+    steps.localize_baseline(dataset_dir, pairs, features, matches, results, dataset=dataset,
+                            conf={"fallback_to_retrieved": gt is None}, overwrite=overwrite)  # reused if made so
     files = {"features": Path(features), "global_features": Path(global_feats),
              "global_model": extract_global.model_path_of(global_feats), "pairs": pairs, "matches": Path(matches),
              "results": results, "db_names": db_names, "query_names": query_names, "local": local,

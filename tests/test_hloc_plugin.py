@@ -6,8 +6,10 @@ the error raised without hloc is tested everywhere.
 
 import inspect
 import json
+import logging
 import sys
 import types
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -15,7 +17,7 @@ import pycolmap
 import pytest
 import torch
 
-from hloc_rendernet import backends, hloc_plugin, io, localize
+from hloc_rendernet import backends, hloc_localize, hloc_plugin, io, localize
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.geometry import pose_error
 
@@ -265,6 +267,37 @@ def test_poses_agree_with_localize_inloc(runs, tiny, tmp_path, monkeypatch):
         assert dt < 1e-3 and dr < 1e-2, (name, dt, dr)
     print(f"\n{len(same_consensus)}/{len(our_logs)} queries with the same RANSAC inliers on both (within 1 cm, "
           "0.1 deg); all the same pose without the half pixel")
+
+
+def test_hloc_localize_reuses_its_files_and_the_fallbacks(runs, tiny, tmp_path, monkeypatch, caplog):
+    """A rerun on the same conf and inputs rewrites nothing: localize_inloc's files, and our localize's where an
+    earlier run fell back to it."""
+    d = runs["own"]
+    files = (the(d, "pairs-*.txt"), the(d, "feats-*.h5"), the(d, "matches-*.h5"))
+    dataset = InLocDataset(tiny, cache_dir=d)
+    step = backends.get_steps("hloc").localize_baseline
+
+    def stamps(results):
+        return [p.stat().st_mtime_ns for p in (results, Path(f"{results}_logs.json"))]
+
+    log = logging.getLogger("hloc_rendernet")  # propagate is off: hand caplog's handler to it
+    log.addHandler(caplog.handler)
+    monkeypatch.setattr(log, "handlers", log.handlers)  # restored after the test (the handler removed with it)
+
+    stock = step(tiny, *files, tmp_path / "stock.txt", dataset=dataset)
+    assert (tmp_path / "stock.txt_logs.pkl").exists()
+    before = stamps(stock)
+    caplog.clear()
+    assert step(tiny, *files, stock, dataset=dataset) == stock and stamps(stock) == before
+    assert "Reusing" in caplog.text
+    monkeypatch.setattr(hloc_localize, "_inloc_camera_mismatch", lambda dataset, queries: "a test's camera")
+    fallback = step(tiny, *files, tmp_path / "fallback.txt", dataset=dataset)
+    assert not (tmp_path / "fallback.txt_logs.pkl").exists()
+    assert json.loads(Path(f"{fallback}_logs.json").read_text()).get("backend") != "hloc.localize_inloc"
+    before = stamps(fallback)
+    caplog.clear()
+    assert step(tiny, *files, fallback, dataset=dataset) == fallback and stamps(fallback) == before
+    assert "Reusing" in caplog.text
 
 
 def test_hloc_pipeline_used_localize_inloc(runs):

@@ -3,7 +3,7 @@
 The paper's claim (RenderNet, section III.B / the "w/o local" ablation): the local descriptors projected from
 nearby real views get closer to what the teacher outputs on a real image of that viewpoint once RenderNet_L
 revises them. Measured here where the truth is known: the *targets* are held-out real database cutouts (the
-fine-tuning validation cutouts of :func:`hloc_rendernet.train._inloc_frames`: every ``val_frame_every``-th
+fine-tuning validation cutouts of :func:`hloc_rendernet.train_data._inloc_frames`: every ``val_frame_every``-th
 cutout of the fine-tuning list, so a fine-tuned checkpoint never trained on them as targets); the *sources*
 are other cutouts near each target, chosen as ``build_virtual_db`` chooses them
 (:class:`~hloc_rendernet.build_virtual_db.SourceProvider`, i.e. :func:`render.select_sources` re-ranked by
@@ -74,7 +74,7 @@ PROJECTED_GLOBAL = "global teacher on F_p (projected_global: teacher)"
 
 
 def heldout_targets(names: Sequence[str], every: int) -> list[str]:
-    """The fine-tuning validation cutouts of ``names``: the rule of :func:`train._inloc_frames`."""
+    """The fine-tuning validation cutouts of ``names``: the rule of :func:`train_data._inloc_frames`."""
     every = int(every)
     if every <= 0:
         raise ValueError("val_frame_every <= 0: fine-tuning holds no cutout out, there is no held-out target")

@@ -7,8 +7,8 @@ AMP), and each step is :func:`hloc_rendernet.train.train_step`, the very functio
 loop logs them). Only the batches are synthetic: ``--distinct`` seeded smooth random images go through the
 frozen local teacher (XFeat, the conf's) for the target maps, F_p is a neighbour's map under a random coverage
 mask (I_p the same under the same mask), the global teacher (the conf's kind) is fitted on those maps, and the
-projected keypoints are random: every tensor has the shape and dtype :func:`train.make_batch` gives at that
-size, so the network's cost is the real one; the render and the data loading (make_batch) are not timed.
+projected keypoints are random: every tensor has the shape and dtype :func:`train_data.make_batch` gives at
+that size, so the network's cost is the real one; the render and the data loading (make_batch) are not timed.
 
 ``--warmup`` steps (cuDNN autotuning, allocator growth) are run first and not counted; then ``--steps`` steps
 are timed (CUDA synchronised at both ends). ``--amp fp16`` (train.py's: float16 + GradScaler) is the default
@@ -60,7 +60,7 @@ def coverage_masks(num: int, height: int, width: int, seed: int, coverage: float
 
 @torch.no_grad()
 def synthetic_batch(conf: dict, teacher, batch_size: int, image_size, distinct: int, seed: int, device):
-    """(batch, global model, descriptor dim): a batch with :func:`train.make_batch`'s keys and shapes.
+    """(batch, global model, descriptor dim): a batch with :func:`train_data.make_batch`'s keys and shapes.
 
     image (B, 3, 8h, 8w), image_mask (B, 1, 8h, 8w), features (B, n, h, w), feature_mask (B, 1, h, w),
     target_dense (B, n, h, w), target_image (B, 3, 8h, 8w), target_global (B, m), kp (B, K, 2),

@@ -3,37 +3,12 @@
     python -m hloc_rendernet.train --conf confs/train_cpu.yaml --output outputs/train [--resume] [--overwrite]
     python -m hloc_rendernet.train --conf confs/train_cpu.yaml --finetune datasets/demo   # + fine-tuning
 
-A training pair is a *target* posed frame and ``num_sources`` nearby *source* frames. The sources' colours,
-world XYZ and teacher outputs (XFeat dense map and keypoints) are projected into the target view with
-:func:`hloc_rendernet.render.render_batch`, giving I_p and F_p; the teachers run on the real target image.
-RenderNet is trained so that
-
-    loss = global_weight * mean_b || G(I_p, F_p)_b - g_b ||^2
-         + local_weight  * sum_{b,cells} M * || L(I_p, F_p) - D ||^2 / sum M
-
-with ``g`` the global teacher's descriptor of the target image (L2-normalised, as is G), ``D`` XFeat's dense
-map of the target image (both dense maps L2-normalised per cell first with ``loss.normalize_local``, the space
-descriptors are compared in: sparse descriptors are the normalised map sampled at keypoints), and ``M`` the
-render's ``feature_mask`` (cells that received projected features) dilated by ``loss.mask_dilation`` cells
-(1 by default: a one-cell ring around the projected region, where RenderNet_L has to synthesise what the
-sources do not cover, so keypoints at its border still get a learned descriptor).
-
-``loss.local_at: keypoints`` trains the local descriptors in the form the virtual database uses them
-(``local_descriptors`` of build_virtual_db): at the target's projected keypoints k (at most
-``loss.max_keypoints``, the highest scores), with s() XFeat's sampler,
-
-    local = mean_k || normalize(d_proj(k) + s(L)(k) - s(F_p)(k)) - s(D)(k) ||^2
-
-where d_proj is the source's own descriptor carried to k (``loss.keypoint_form``: ``keypoint_correction``, the
-default, takes L only where F_p exists, as build_virtual_db's form of that name). The cell loss trains the 1/8
-map, while the database samples its change at keypoints and adds it to d_proj, a quantity the cell loss never
-sees. ``loss.keypoint_loss: contrastive`` replaces the distance by a symmetric InfoNCE over the target's
-keypoints (:func:`keypoint_contrastive`, ``loss.temperature``): each revised descriptor must be nearer its own
-teacher descriptor than the other keypoints' ones, the decision nearest-neighbour matching makes; it then also
-logs ``local_distance`` and ``local_projected_contrastive``. Every batch with projected keypoints also logs
-``local_projected``, the same keypoint distance for d_proj itself (RenderNet_L unchanged): the revision helps
-where ``local`` at keypoints falls below it. ``confs/train_cpu.yaml`` (the pipelines' conf) trains the
-contrastive keypoint loss; ``default_conf`` and ``confs/train_paper.yaml`` keep the paper's cell loss.
+A training pair is a *target* posed frame and ``num_sources`` nearby *source* frames, whose colours, world XYZ
+and teacher outputs are projected into the target view, giving I_p and F_p (the frames, the sources and the
+batches, the image sizes and the frame cache: :mod:`hloc_rendernet.train_data`). RenderNet is trained to give
+from them what the teachers give on the real target image: the global teacher's descriptor (RenderNet_G) and
+XFeat's dense map (RenderNet_L), at the map's cells (the paper's loss) or at the projected keypoints
+(``loss.local_at: keypoints``): the losses of :mod:`hloc_rendernet.train_losses`, with their formulas.
 
 Stages. ``pretrain`` (when ``data.scannet_dir`` is set): targets are the frames of ScanNet-layout sequences, the
 sources are drawn *uniformly* among the target's neighbours (the paper's sampling): frames of the same scene
@@ -45,7 +20,7 @@ target: a target is never its own source), as the paper fine-tunes on the test d
 from ``finetune.init`` (a checkpoint) or from the pretraining of the same run; each stage writes into its own
 folder ``OUTPUT/{pretrain,finetune}/``: ``checkpoint_last.pt``, ``checkpoint_best.pt`` (lowest validation
 loss), ``train_log.json`` (per-epoch train / validation losses), ``train_losses.png`` (those losses plotted per
-epoch, rewritten with the log) and ``global-teacher.npz``.
+epoch, rewritten with the log: :mod:`hloc_rendernet.train_plot`) and ``global-teacher.npz``.
 
 Global teacher. ``teachers.global`` names a :class:`~hloc_rendernet.teachers.global_descriptors.GlobalModel`
 (``gem`` by default: GeM over XFeat's dense map + PCA whitening; ``vlad`` also works). It is loaded from
@@ -59,15 +34,6 @@ whitening-independent pooled feature, and the FC is simply swapped for the datab
 fine-tuning. RenderNet_L's last 1 x 1 conv is XFeat's (``block_fusion[2]``), frozen too. The teacher names in
 the checkpoints are ``{"local": "xfeat", "global": "gem", "global_fitted_on": tag}``; a checkpoint whose
 ``local`` / ``global`` teacher differs from the conf's raises a ValueError when resumed or fine-tuned from.
-
-Image sizes. Frames are resized to ``data.image_size`` (W, H) (cameras scaled, XYZ nearest). XFeat runs on
-that image resized to sides that are multiples of 32 (``network_size``), and the render's feature grid
-follows it, so I_p and its mask are resized to that size (8h x 8w) before RenderNet (e.g. 320 x 240 -> 320 x
-224): the dense maps of RenderNet, F_p and the teacher then share one grid.
-
-Caching. Each frame's resized image, XYZ, XFeat outputs and global teacher descriptor live in an LRU of
-``cache.max_frames`` frames (about 1.5 MB a frame at 320 x 240 plus the renderer's per-view cache), so memory
-stays bounded whatever the dataset size; evicted frames are recomputed.
 
 Determinism and resume. Everything is seeded from ``seed``: the model's initialisation (torch), the epoch's
 target order and each batch's sources (numpy generators derived from (seed, stage, epoch, batch), so a batch
@@ -91,36 +57,17 @@ RenderImageNet (``model: {architecture: render_image}``, confs/train_render_imag
 pairs, batches, stages, checkpoints, resume and fine-tuning train the paper's ablation baseline
 :class:`~hloc_rendernet.build_virtual_db.RenderImageNet` instead (the other ``model`` keys are its conf: channels,
 levels, ...): from the same input (I_p, F_p and their masks) it synthesises the image, on which the local teacher
-then runs (build_virtual_db's ``render_image`` mode). Its loss (:func:`render_image_loss`) is
-
-    loss = image_weight   * mean_{b,c,pixels} | S - I |
-         + feature_weight * sum_{b,cells} M * || X(S) - D ||^2 / sum M
-
-with ``S`` the synthesised image and ``I`` the real target image at the network size (``target_image`` of
-:func:`make_batch`: exactly the input XFeat's dense map D was computed on), L1 over *all* pixels (the holes of
-I_p too: the network has to fill them, as RenderNet_L has to synthesise descriptors there), and ``X(S)`` XFeat's
-dense map of the synthesised image, compared with D exactly as RenderNet_L's map is (per-cell L2 normalisation
-with ``normalize_local``, the mask M = feature_mask dilated by ``mask_dilation``). The teacher is frozen but
-differentiated through. Why both: what the virtual view is used for is the teacher's descriptors of S, and an L1
-optimum is the conditional mean of the pixels (blurry where the sources disagree or leave holes) on which XFeat's
-descriptors are not those of a real image; the feature term (a perceptual loss with the very teacher) asks
-for what matters downstream, the L1 term keeps S an image (the feature term alone is blind to colour and
-exposure, and XFeat's map is 1/8 resolution). ``loss.image_weight`` 1 and ``loss.feature_weight`` 0.1 by
-default: on the demo, I_p's L1 is 0.14 - 0.20 over all pixels and its feature term about 0.4, so the feature term
-starts at about a quarter of the L1 one: it steers S towards what XFeat sees in the real image without
-dominating, which could make S drift away from an image towards whatever pattern gives XFeat the right map (a
-chosen value, not a tuned one); ``feature_weight: 0`` is the pure image reconstruction (and skips the teacher's
-forward and backward). There is no global loss: RenderImageNet's global descriptor is the global
-teacher's on the teacher's output on S. The loss dict also holds, as metrics (no gradient), the L1 over the
-valid pixels of I_p (``image_valid``) and the same L1 / feature terms of I_p itself (``ip_image``,
-``ip_image_valid``, ``ip_feature``), so the log says whether S beats I_p. The global teacher is still fitted
-(or loaded) and named in the checkpoints' ``teachers`` exactly as for RenderNet, since build_virtual_db checks
-them against the database's files. A checkpoint of the other architecture given to resume or ``finetune.init``
-raises a ValueError.
+then runs (build_virtual_db's ``render_image`` mode), trained with its own loss
+(:func:`~hloc_rendernet.train_losses.render_image_loss`). The global teacher is still fitted (or loaded) and
+named in the checkpoints' ``teachers`` exactly as for RenderNet, since build_virtual_db checks them against the
+database's files. A checkpoint of the other architecture given to resume or ``finetune.init`` raises a
+ValueError.
 
 Python API: ``main(conf, output_dir, resume=False, finetune_dir=None) -> Path`` (the last stage's
-``checkpoint_last.pt``), :func:`distillation_loss`, :func:`render_image_loss`, :func:`load_conf`,
-:class:`FrameSet`.
+``checkpoint_last.pt``), :func:`load_conf`, :func:`train_step`; the losses
+(:func:`~hloc_rendernet.train_losses.distillation_loss`, :func:`~hloc_rendernet.train_losses.render_image_loss`)
+and the data (:class:`~hloc_rendernet.train_data.FrameSet`, :func:`~hloc_rendernet.train_data.make_batch`) in
+their modules.
 """
 
 from __future__ import annotations
@@ -131,29 +78,23 @@ import json
 import math
 import random
 import time
-from collections import OrderedDict
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional
 
-import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 import yaml
 from tqdm import tqdm
 
 from . import logger, provenance
 from .conf import merge_conf
-from .datasets.scannet import list_scenes, resize_nearest
-from .extract_features import read_image
 from .extract_global import names_tag
-from .geometry import scale_camera
-from .render import SourceView, render_batch, select_sources
-from .rendernet import (RenderNet, keypoint_descriptors, load_checkpoint, network_inputs, save_checkpoint,
-                        whitening_head, xfeat_descriptor_head)
+from .rendernet import RenderNet, load_checkpoint, save_checkpoint, whitening_head, xfeat_descriptor_head
 from .teachers import get_model
 from .teachers.global_descriptors import GlobalModel
-from .teachers.xfeat import sample_dense_descriptors
+from .train_data import FrameSet, _inloc_frames, _scannet_frames, make_batch, neighbour_candidates, sample_sources
+from .train_losses import default_conf as default_loss_conf, forward_losses
+from .train_plot import plot_losses
 
 CHECKPOINT = "checkpoint_last.pt"
 BEST = "checkpoint_best.pt"
@@ -189,14 +130,7 @@ default_conf = {
                                     #   {architecture: render_image, ...}: RenderImageNet and its conf instead
     "init_heads": True,             # copy the teachers' last layers into the heads ...
     "freeze_heads": True,           # ... and freeze them (the paper)
-    "loss": {"global_weight": 1.0, "local_weight": 1.0, "mask_dilation": 1, "normalize_local": True,
-             "local_at": "cells",     # "cells": || L - D || on the map; "keypoints": at the projected keypoints,
-                                      #   in build_virtual_db's keypoint form (see the module docstring)
-             "max_keypoints": 1024,   # projected keypoints per target for "keypoints" (the highest scores)
-             "keypoint_form": "keypoint_correction",  # for "keypoints": build_virtual_db's local_descriptors
-             "keypoint_loss": "distance",  # for "keypoints": "distance" (|| d - t ||^2) or "contrastive"
-             "temperature": 0.05,     # of the contrastive loss's softmax over the target's keypoints
-             "image_weight": 1.0, "feature_weight": 0.1},  # the last two: RenderImageNet only
+    "loss": default_loss_conf,      # the losses' conf (train_losses.default_conf)
     "train": {
         "epochs": 2,
         "pairs_per_epoch": 64,
@@ -282,300 +216,14 @@ def set_rng_state(state: dict):
 
 
 # ---------------------------------------------------------------------------------------------
-# Frames
-
-
-class FrameSet:
-    """Posed views (dataset :class:`~hloc_rendernet.datasets.base.View`) resized for training, with teachers.
-
-    views: the views; groups: a group id per view (a scene; neighbours come from the same group);
-    orders: the view's position in its sequence (frame_window); image_size: (W, H).
-    ``record(i)`` -> dict: ``source`` (:class:`SourceView` of the resized frame with XFeat's raw dense map and
-    keypoints, on ``device``), ``dense`` (n, h, w) the local teacher's map, ``global`` (m,) the global
-    teacher's descriptor (once :meth:`set_global_model` was called), ``camera``, ``cam_from_world``.
-    At most ``max_cached`` records are kept (least recently used evicted).
-    """
-
-    def __init__(self, views: Sequence, groups: Sequence[int], orders: Sequence[int], image_size, local_teacher,
-                 device, max_cached: int = 256):
-        self.views, self.groups, self.orders = list(views), np.asarray(groups), np.asarray(orders)
-        self.size = (int(image_size[0]), int(image_size[1]))
-        self.teacher, self.device = local_teacher, torch.device(device)
-        self.max_cached = max(int(max_cached), 1)
-        self.global_model: Optional[GlobalModel] = None
-        self._cache: OrderedDict = OrderedDict()
-        self.poses = np.stack([np.asarray(v.cam_from_world, np.float64) for v in self.views]) if self.views \
-            else np.zeros((0, 4, 4))
-
-    def __len__(self):
-        return len(self.views)
-
-    def camera(self, i: int) -> dict:
-        cam = self.views[i].camera
-        W, H = self.size
-        return scale_camera(cam, W / cam["width"], H / cam["height"])
-
-    @torch.no_grad()
-    def teacher_outputs(self, i: int):
-        """(resized image (H, W, 3) uint8, XFeat outputs on it with the dense map) of view i."""
-        view = self.views[i]
-        image = read_image(Path(view.image_path))
-        W, H = self.size
-        if image.shape[:2] != (H, W):
-            interp = cv2.INTER_AREA if image.shape[1] > W else cv2.INTER_LINEAR
-            image = cv2.resize(image, (W, H), interpolation=interp)
-        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float().div(255).to(self.device)
-        return image, self.teacher({"image": x})
-
-    def global_input(self, pred: dict):
-        key = self.global_model.input_key if self.global_model is not None else "dense_descriptors"
-        if key == "dense_descriptors":
-            return pred["dense_descriptors"][0].float().cpu().numpy()
-        valid = pred["scores"][0] > 0
-        return pred["descriptors"][0][:, valid].float().cpu().numpy()
-
-    def set_global_model(self, model: GlobalModel):
-        self.global_model = model
-        for rec in self._cache.values():
-            rec["global"] = self._global_descriptor(rec["_input"])
-
-    def _global_descriptor(self, x):
-        return torch.from_numpy(self.global_model([x])[0]).to(self.device)
-
-    def record(self, i: int) -> dict:
-        i = int(i)
-        if i in self._cache:
-            self._cache.move_to_end(i)
-            return self._cache[i]
-        image, pred = self.teacher_outputs(i)
-        view = self.views[i]
-        camera = self.camera(i)
-        W, H = self.size
-        xyz = np.asarray(view.world_xyz(), np.float32)
-        if xyz.shape[:2] != (H, W):
-            xyz = resize_nearest(xyz, W, H)
-        src = SourceView.from_arrays(image, xyz, camera, view.cam_from_world, pred, name=view.name,
-                                     device=self.device)
-        x = self.global_input(pred)
-        rec = {"source": src, "dense": pred["dense_descriptors"][0].float(), "camera": camera,
-               "cam_from_world": np.asarray(view.cam_from_world, np.float64), "_input": x,
-               "global": None if self.global_model is None else self._global_descriptor(x)}
-        self._cache[i] = rec
-        while len(self._cache) > self.max_cached:
-            self._cache.popitem(last=False)
-        return rec
-
-
-def neighbour_candidates(frames: FrameSet, i: int, allowed: np.ndarray, window: Optional[int],
-                         max_distance: float, min_cos: float, pool: int) -> np.ndarray:
-    """Indices (<= pool,) of the frames a target i may take sources from: same group, within ``window``
-    positions, among ``allowed`` (bool mask), accepted by select_sources; never i itself. Empty if none."""
-    ok = allowed & (frames.groups == frames.groups[i])
-    if window is not None:
-        ok &= np.abs(frames.orders - frames.orders[i]) <= window
-    ok[i] = False
-    cand = np.flatnonzero(ok)
-    if len(cand) == 0:
-        return cand
-    try:
-        sel = select_sources(frames.poses[i], frames.poses[cand], k=pool, max_distance=max_distance,
-                             min_cos=min_cos, target_name=frames.views[i].name)
-    except ValueError:
-        return np.zeros(0, np.int64)
-    return cand[sel]
-
-
-def sample_sources(rng: np.random.Generator, candidates: np.ndarray, k: int) -> list[int]:
-    """k sources drawn uniformly without replacement among the candidates (all of them if fewer)."""
-    if len(candidates) <= k:
-        return [int(c) for c in candidates]
-    return [int(c) for c in rng.choice(candidates, k, replace=False)]
-
-
-# ---------------------------------------------------------------------------------------------
-# Batches and the loss
-
-
-def make_batch(frames: FrameSet, targets: Sequence[int], sources: Sequence[Sequence[int]], render_conf: dict,
-               max_keypoints: int = default_conf["loss"]["max_keypoints"]) -> dict:
-    """Render the sources into the targets and stack what RenderNet and the loss need.
-
-    Returns image (B, 3, 8h, 8w), image_mask (B, 1, 8h, 8w), features (B, n, h, w), feature_mask (B, 1, h, w),
-    target_dense (B, n, h, w), target_global (B, m) (if a global model is set), target_image (B, 3, 8h, 8w) the
-    real target image in [0, 1] at the network size (resized as XFeat resizes its input: target_dense is XFeat's
-    map of exactly this image), and the projected keypoints of :func:`projected_keypoints`.
-    """
-    recs = [frames.record(t) for t in targets]
-    srcs = [[frames.record(s)["source"] for s in ss] for ss in sources]
-    out = render_batch([r["camera"] for r in recs], [r["cam_from_world"] for r in recs], srcs, render_conf)
-    batch = network_inputs(out)  # at XFeat's network size (see the module docstring)
-    h, w = batch["features"].shape[-2:]
-    dense = torch.stack([r["dense"] for r in recs])
-    if dense.shape[-2:] != (h, w):
-        raise ValueError(f"teacher map {tuple(dense.shape[-2:])} and rendered grid {(h, w)} differ: use "
-                         f"render conf feature_grid 'xfeat'")
-    batch["target_dense"] = dense
-    target = torch.stack([r["source"].image for r in recs]).float()
-    if target.shape[-2:] != (8 * h, 8 * w):
-        target = F.interpolate(target, (8 * h, 8 * w), mode="bilinear", align_corners=False)
-    batch["target_image"] = target
-    if all(r["global"] is not None for r in recs):
-        batch["target_global"] = torch.stack([r["global"] for r in recs]).float()
-    batch.update(projected_keypoints(out, [r["camera"] for r in recs], max_keypoints))
-    return batch
-
-
-def projected_keypoints(renders: list[dict], cameras: list[dict], max_keypoints: int) -> dict:
-    """The renders' projected keypoints, padded: ``kp`` (B, K, 2) in target pixels, ``kp_descriptors``
-    (B, n, K) the sources' descriptors carried to them, ``kp_valid`` (B, K) bool, ``kp_image_size`` (B, 2) (W, H);
-    per target the ``max_keypoints`` highest scores."""
-    kept = [torch.argsort(r["scores"].float(), descending=True)[:max_keypoints] for r in renders]
-    K = max([len(k) for k in kept] + [1])
-    n, device = renders[0]["descriptors"].shape[0], renders[0]["descriptors"].device  # the batch's device
-    kp = torch.zeros(len(renders), K, 2, device=device)
-    desc = torch.zeros(len(renders), n, K, device=device)
-    valid = torch.zeros(len(renders), K, dtype=torch.bool, device=device)
-    for b, (r, idx) in enumerate(zip(renders, kept)):
-        kp[b, :len(idx)] = r["keypoints"][idx].float()
-        desc[b, :, :len(idx)] = r["descriptors"][:, idx].float()
-        valid[b, :len(idx)] = True
-    size = torch.tensor([[float(c["width"]), float(c["height"])] for c in cameras], device=device)
-    return {"kp": kp, "kp_descriptors": desc, "kp_valid": valid, "kp_image_size": size}
-
-
-def keypoint_distance(descriptors: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """mean over the valid keypoints of || d - t ||^2; descriptors, target (B, n, K) unit, valid (B, K)."""
-    return ((descriptors - target) ** 2).sum(1)[valid].sum() / valid.sum().clamp(min=1)
-
-
-def keypoint_contrastive(descriptors: torch.Tensor, target: torch.Tensor, valid: torch.Tensor,
-                         temperature: float) -> torch.Tensor:
-    """Symmetric InfoNCE between the revised descriptors and the teacher's at the same keypoints, (B, n, K) unit.
-
-    Each keypoint's descriptor must pick its own teacher descriptor among the target's other valid keypoints,
-    and the other way round: the nearest-neighbour decision matching makes, which an L2 distance to the
-    teacher does not see (a descriptor pulled toward the mean of its neighbours can get closer and less distinct).
-    Mean over the valid keypoints of both directions' cross-entropies.
-    """
-    logits = torch.einsum("bnk,bnj->bkj", descriptors, target) / float(temperature)  # (B, K, K)
-    pair = valid[:, :, None] & valid[:, None, :]
-    logits = logits.masked_fill(~pair, float("-inf"))
-    labels = torch.arange(logits.shape[-1], device=logits.device).expand(logits.shape[:2])
-    rows = F.cross_entropy(logits[valid], labels[valid], reduction="sum")
-    cols = F.cross_entropy(logits.transpose(1, 2)[valid], labels[valid], reduction="sum")
-    return (rows + cols) / (2 * valid.sum().clamp(min=1))
-
-
-def distillation_loss(pred: dict, batch: dict, conf: dict) -> dict:
-    """Global, local and total distillation losses (scalars) of RenderNet's outputs on a batch.
-
-    global: mean over the batch of || G - g ||^2 (both L2-normalised); local (``local_at: cells``): || L - D ||^2
-    summed over channels, averaged over the cells of :func:`_local_mask`, L and D L2-normalised per cell first
-    with ``normalize_local``; with ``local_at: keypoints`` see the module docstring. conf: the ``loss`` section.
-    """
-    conf = {**default_conf["loss"], **(conf or {})}
-    g = ((pred["global_descriptor"].float() - batch["target_global"].float()) ** 2).sum(-1).mean()
-    if conf["local_at"] not in ("cells", "keypoints"):
-        raise ValueError(f"loss.local_at must be 'cells' or 'keypoints', not {conf['local_at']!r}")
-    if conf["keypoint_loss"] not in ("distance", "contrastive"):
-        raise ValueError(f"loss.keypoint_loss must be 'distance' or 'contrastive', not {conf['keypoint_loss']!r}")
-    out = {}
-    has_keypoints = "kp" in batch and bool(batch["kp_valid"].any())
-    if has_keypoints:
-        kp, valid, size = batch["kp"], batch["kp_valid"], batch["kp_image_size"]
-        target = sample_dense_descriptors(batch["target_dense"].float(), kp, size)
-        projected = F.normalize(batch["kp_descriptors"].float(), dim=1)
-        out["local_projected"] = keypoint_distance(projected, target, valid)
-    if conf["local_at"] == "cells":
-        loc = _masked_cell_l2(pred["dense_descriptors"].float(), batch["target_dense"].float(),
-                              _local_mask(batch, conf), conf["normalize_local"])
-    elif has_keypoints:
-        revised = keypoint_descriptors(pred["dense_descriptors"].float(), batch["features"].float(),
-                                       batch["feature_mask"].float(), projected, kp, size, conf["keypoint_form"])
-        if conf["keypoint_loss"] == "distance":
-            loc = keypoint_distance(revised, target, valid)
-        else:
-            loc = keypoint_contrastive(revised, target, valid, conf["temperature"])
-            with torch.no_grad():  # the reference in the loss's own terms, and the distance it trades
-                out["local_projected_contrastive"] = keypoint_contrastive(projected, target, valid,
-                                                                          conf["temperature"])
-                out["local_distance"] = keypoint_distance(revised, target, valid)
-    else:
-        loc = pred["dense_descriptors"].float().sum() * 0.0  # no projected keypoint in the batch: no local term
-    total = conf["global_weight"] * g + conf["local_weight"] * loc
-    return {"total": total, "global": g, "local": loc, **out}
-
-
-def _local_mask(batch: dict, conf: dict) -> torch.Tensor:
-    """The cells of the local terms (B, 1, h, w): the render's feature_mask dilated by ``mask_dilation`` cells."""
-    M = batch["feature_mask"].float()
-    r = int(conf["mask_dilation"])
-    return F.max_pool2d(M, 2 * r + 1, stride=1, padding=r) if r > 0 else M
-
-
-def _masked_cell_l2(p: torch.Tensor, t: torch.Tensor, M: torch.Tensor, normalize: bool) -> torch.Tensor:
-    if normalize:
-        p, t = F.normalize(p, dim=1), F.normalize(t, dim=1)
-    cell = ((p - t) ** 2).sum(1, keepdim=True)
-    return (cell * M).sum() / M.sum().clamp(min=1.0)
-
-
-def render_image_loss(pred: dict, batch: dict, conf: dict, teacher=None) -> dict:
-    """RenderImageNet's loss (see the module docstring) and metrics (scalars) on a batch.
-
-    pred: ``image`` (B, 3, H, W) the synthesised image; batch: :func:`make_batch`'s (``target_image``,
-    ``target_dense``, ``image``, ``image_mask``, ``feature_mask``); teacher: the (frozen) local teacher, with a
-    ``dense_forward`` (XFeat), needed when ``feature_weight`` > 0 (else the feature terms are not computed).
-    Returns total = image_weight * image + feature_weight * feature, image (L1 over all pixels), feature (masked
-    L2 of the teacher's maps, as :func:`distillation_loss`'s local term), and the metrics image_valid (L1 over
-    the valid pixels of I_p), ip_image, ip_image_valid, ip_feature (the same of I_p itself; no gradient).
-    conf: the ``loss`` section.
-    """
-    conf = {**default_conf["loss"], **(conf or {})}
-    S, target = pred["image"].float(), batch["target_image"].float()
-    if S.shape != target.shape:
-        raise ValueError(f"synthesised image {tuple(S.shape)} and target image {tuple(target.shape)} differ")
-    Ip, Vm = batch["image"].float(), batch["image_mask"].float()
-    nv = (Vm.sum() * 3).clamp(min=1.0)
-    err = (S - target).abs()
-    out = {"image": err.mean(), "image_valid": (err * Vm).sum() / nv}
-    with torch.no_grad():
-        ip_err = (Ip - target).abs()
-        out.update(ip_image=ip_err.mean(), ip_image_valid=(ip_err * Vm).sum() / nv)
-    total = float(conf["image_weight"]) * out["image"]
-    fw = float(conf["feature_weight"])
-    if fw > 0:
-        if teacher is None or not hasattr(teacher, "dense_forward"):
-            raise ValueError("render_image_loss: feature_weight > 0 needs the local teacher (with dense_forward)")
-        M = _local_mask(batch, conf)
-        t = batch["target_dense"].float()
-        dense = teacher.dense_forward(S)[0].float()
-        if dense.shape != t.shape:
-            raise ValueError(f"teacher map of the synthesised image {tuple(dense.shape)} and of the target "
-                             f"{tuple(t.shape)} differ")
-        out["feature"] = _masked_cell_l2(dense, t, M, conf["normalize_local"])
-        with torch.no_grad():
-            out["ip_feature"] = _masked_cell_l2(teacher.dense_forward(Ip)[0].float(), t, M, conf["normalize_local"])
-        total = total + fw * out["feature"]
-    return {"total": total, **out}
-
-
-def forward_losses(model, batch: dict, conf: dict, use_amp: bool, render_image_teacher=None,
-                   amp_dtype: torch.dtype = torch.float16) -> dict:
-    """The model's losses on a batch (:func:`distillation_loss`, or :func:`render_image_loss` when
-    ``render_image_teacher`` is given), the forward under ``torch.autocast`` (``amp_dtype``) when ``use_amp``."""
-    device_type = next(model.parameters()).device.type
-    with torch.autocast(device_type, dtype=amp_dtype, enabled=use_amp):
-        pred = model(batch)
-        if render_image_teacher is not None:  # the teacher runs on the synthesised image: inside autocast too
-            return render_image_loss(pred, batch, conf["loss"], render_image_teacher)
-    return distillation_loss(pred, batch, conf["loss"])
+# One optimisation step
 
 
 def train_step(model, opt, scaler, batch: dict, conf: dict, use_amp: bool, render_image_teacher=None,
                amp_dtype: torch.dtype = torch.float16) -> dict:
     """One optimisation step of :func:`train_stage` (also what bench/bench_train.py times): the losses
-    (:func:`forward_losses`), the GradScaler-scaled backward, gradient clipping (``train.grad_clip``), the step."""
+    (:func:`~hloc_rendernet.train_losses.forward_losses`), the GradScaler-scaled backward, gradient clipping
+    (``train.grad_clip``), the step."""
     losses = forward_losses(model, batch, conf, use_amp, render_image_teacher, amp_dtype)
     opt.zero_grad(set_to_none=True)
     scaler.scale(losses["total"]).backward()
@@ -585,6 +233,16 @@ def train_step(model, opt, scaler, batch: dict, conf: dict, use_amp: bool, rende
     scaler.step(opt)
     scaler.update()
     return losses
+
+
+def _trainable(model) -> list:
+    if hasattr(model, "trainable_parameters"):
+        return model.trainable_parameters()
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+# ---------------------------------------------------------------------------------------------
+# Stages: the global teacher, the model, the log
 
 
 def _architecture(conf: dict) -> str:
@@ -602,69 +260,6 @@ def build_render_image_model(conf: dict, descriptor_dim: int):
     """RenderImageNet from the ``model`` conf (its own keys), for teacher maps of ``descriptor_dim`` channels."""
     from .build_virtual_db import RenderImageNet
     return RenderImageNet({**conf["model"], "architecture": "render_image", "descriptor_dim": descriptor_dim})
-
-
-def _trainable(model) -> list:
-    if hasattr(model, "trainable_parameters"):
-        return model.trainable_parameters()
-    return [p for p in model.parameters() if p.requires_grad]
-
-
-# ---------------------------------------------------------------------------------------------
-# Stages: frames, splits, the global teacher, the model
-
-
-def _scannet_frames(conf: dict):
-    d = conf["data"]
-    root = Path(d["scannet_dir"])
-    if not root.exists() and d.get("synthetic"):
-        from .datasets import synthetic
-        syn = dict(d["synthetic"])
-        logger.info("Generating the synthetic dataset (%s) for %s.", syn, root)
-        synthetic.main(root.parent, preset=syn.get("preset", "demo"), seed=int(syn.get("seed", 0)))
-    scenes = list_scenes(root)
-    views, groups, orders = [], [], []
-    for g, scene in enumerate(scenes):
-        ids = scene.frame_ids()[:: int(d["frame_step"])]
-        if d["max_frames_per_scene"]:
-            ids = ids[: int(d["max_frames_per_scene"])]
-        for o, i in enumerate(ids):
-            views.append(scene.view(i))
-            groups.append(g)
-            orders.append(o)
-    groups, orders = np.asarray(groups), np.asarray(orders)
-    if d["val_split"] == "scenes":
-        names = [s.name for s in scenes]
-        val_names = d["val_scenes"] or names[len(names) - int(d["val_num_scenes"]):]
-        unknown = set(val_names) - set(names)
-        if unknown:
-            raise ValueError(f"data.val_scenes {sorted(unknown)} are not scenes of {root} ({names})")
-        if len(val_names) >= len(names):
-            raise ValueError(f"data.val_split 'scenes': {root} has {len(names)} scene(s), none would be left "
-                             "for training; use val_split 'frames'")
-        is_val = np.isin(np.asarray(names)[groups], val_names)
-        val_sources = is_val  # a held-out scene is rendered from its own frames
-    elif d["val_split"] == "frames":
-        is_val = orders % int(d["val_frame_every"]) == int(d["val_frame_every"]) // 2
-        val_sources = ~is_val  # held-out frames are rendered from the training frames
-    else:
-        raise ValueError(f"data.val_split must be 'scenes' or 'frames', not {d['val_split']!r}")
-    return views, groups, orders, ~is_val, is_val, val_sources
-
-
-def _inloc_frames(conf: dict, cache_dir: Path):
-    from .datasets.inloc import InLocDataset
-    f = conf["finetune"]
-    dataset = InLocDataset(Path(f["dataset_dir"]), cache_dir=Path(f["pose_cache_dir"] or cache_dir))
-    names = list(f["names"]) if f["names"] else dataset.posed_database_names(f["floors"])
-    if f["max_cutouts"]:
-        names = names[: int(f["max_cutouts"])]
-    dataset.precompute_poses(names)
-    views = [dataset.database_view(n) for n in names]
-    n = len(views)
-    every = int(f["val_frame_every"])
-    is_val = (np.arange(n) % every == every // 2) if every > 0 else np.zeros(n, bool)
-    return views, np.zeros(n, np.int64), np.arange(n), ~is_val, is_val, ~is_val
 
 
 def _stage_conf(conf: dict, stage: str) -> dict:
@@ -753,65 +348,6 @@ def _write_log(path: Path, log: dict):
     tmp.replace(path)
     if log.get("epochs"):
         plot_losses(log["epochs"], path.with_name(LOSS_PLOT), f"{log.get('stage', '')}: losses per epoch")
-
-
-# the curves of plot_losses: (log key, BGR colour, dashed)
-LOSS_CURVES = (("train_total", (40, 40, 40), False), ("val_total", (40, 40, 40), True),
-               ("train_global", (180, 90, 20), False), ("val_global", (180, 90, 20), True),
-               ("train_local", (30, 30, 200), False), ("val_local", (30, 30, 200), True))
-
-
-def plot_losses(epochs: list[dict], path: Path, title: str = "losses per epoch", size=(720, 420)) -> Path:
-    """A PNG (W, H = size) of the train and validation losses (total, global, local) over the epochs of a stage's
-    log (its ``epochs`` entries); curves absent from the log are left out. Written atomically; returns path."""
-    W, H = size
-    left, right, top, bottom = 70, 170, 36, 40
-    img = np.full((H, W, 3), 255, np.uint8)
-    curves = [(k, c, d, np.array([e.get(k, np.nan) for e in epochs], np.float64)) for k, c, d in LOSS_CURVES]
-    curves = [cv for cv in curves if np.isfinite(cv[3]).any()]
-    vals = np.concatenate([v[np.isfinite(v)] for *_, v in curves]) if curves else np.zeros(1)
-    lo, hi = float(vals.min()), float(vals.max())
-    if hi - lo < 1e-9:
-        lo, hi = lo - 0.5, hi + 0.5
-    pad = 0.05 * (hi - lo)
-    lo, hi = lo - pad, hi + pad
-    n = len(epochs)
-    x_of = lambda i: int(round(left + (i + 0.5) * (W - left - right) / n))  # noqa: E731
-    y_of = lambda v: int(round(top + (hi - v) * (H - top - bottom) / (hi - lo)))  # noqa: E731
-    font, black, grey = cv2.FONT_HERSHEY_SIMPLEX, (0, 0, 0), (200, 200, 200)
-    cv2.rectangle(img, (left, top), (W - right, H - bottom), black, 1)
-    for t in np.linspace(lo + pad, hi - pad, 5):
-        y = y_of(t)
-        cv2.line(img, (left, y), (W - right, y), grey, 1)
-        cv2.putText(img, f"{t:.3f}", (4, y + 4), font, 0.4, black, 1, cv2.LINE_AA)
-    for i in range(0, n, max(1, n // 10)):
-        cv2.putText(img, str(int(epochs[i].get("epoch", i)) + 1), (x_of(i) - 4, H - bottom + 16), font, 0.4, black, 1,
-                    cv2.LINE_AA)
-    cv2.putText(img, "epoch", ((left + W - right) // 2 - 20, H - 8), font, 0.45, black, 1, cv2.LINE_AA)
-    cv2.putText(img, title, (left, 22), font, 0.55, black, 1, cv2.LINE_AA)
-    for j, (key, colour, dashed, v) in enumerate(curves):
-        pts = [(x_of(i), y_of(x)) for i, x in enumerate(v) if np.isfinite(x)]
-        for a, b in zip(pts, pts[1:]):
-            if dashed:  # every other tenth of the segment
-                for t in range(0, 10, 2):
-                    p0 = (int(a[0] + (b[0] - a[0]) * t / 10), int(a[1] + (b[1] - a[1]) * t / 10))
-                    p1 = (int(a[0] + (b[0] - a[0]) * (t + 1) / 10), int(a[1] + (b[1] - a[1]) * (t + 1) / 10))
-                    cv2.line(img, p0, p1, colour, 2, cv2.LINE_AA)
-            else:
-                cv2.line(img, a, b, colour, 2, cv2.LINE_AA)
-        for pt in pts:
-            cv2.circle(img, pt, 3, colour, -1, cv2.LINE_AA)
-        y = top + 14 + 20 * j
-        for x0 in ((W - right + 12, W - right + 20, W - right + 28) if dashed else (W - right + 12,)):
-            cv2.line(img, (x0, y - 4), (x0 + (6 if dashed else 24), y - 4), colour, 2, cv2.LINE_AA)
-        cv2.putText(img, key, (W - right + 42, y), font, 0.42, black, 1, cv2.LINE_AA)
-    ok, data = cv2.imencode(".png", img)
-    if not ok:
-        raise RuntimeError(f"could not encode the loss plot {path}")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data.tobytes())
-    tmp.replace(path)
-    return path
 
 
 def _mean(sums: dict) -> dict:

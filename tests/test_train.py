@@ -8,8 +8,11 @@ import pytest
 import torch
 
 from hloc_rendernet import train as T
+from hloc_rendernet import train_data as D
+from hloc_rendernet import train_losses as L
 from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.rendernet import load_checkpoint
+from hloc_rendernet.train_plot import plot_losses
 
 from conftest import TruePoses
 
@@ -40,7 +43,7 @@ def _train_steps(model, batch, loss_conf, steps=6) -> list[dict]:
     model.train()
     history = []
     for _ in range(steps):
-        losses = T.distillation_loss(model(batch), batch, loss_conf)
+        losses = L.distillation_loss(model(batch), batch, loss_conf)
         opt.zero_grad()
         losses["total"].backward()
         opt.step()
@@ -52,12 +55,12 @@ def _fixed_batch(conf: dict, tmp_path, **batch_kwargs):
     """(batch of 2 pretraining targets with 3 sources each, a seeded RenderNet with the teachers' heads,
     the targets, their source candidates)."""
     teacher = T.get_model("xfeat")({**conf["teachers"]["local"], "dense": True}).eval()
-    views, groups, orders, train_m, *_ = T._scannet_frames(conf)
-    frames = T.FrameSet(views, groups, orders, (160, 120), teacher, "cpu")
+    views, groups, orders, train_m, *_ = D._scannet_frames(conf)
+    frames = D.FrameSet(views, groups, orders, (160, 120), teacher, "cpu")
     targets = [int(i) for i in np.flatnonzero(train_m)[:2]]
-    cands = [T.neighbour_candidates(frames, t, train_m, 10, 1.5, 0.5, 8) for t in targets]
+    cands = [D.neighbour_candidates(frames, t, train_m, 10, 1.5, 0.5, 8) for t in targets]
     gm = T._global_model(conf, "pretrain", tmp_path, frames, np.flatnonzero(train_m), 0)
-    batch = T.make_batch(frames, targets, [list(c[:3]) for c in cands], {}, **batch_kwargs)
+    batch = D.make_batch(frames, targets, [list(c[:3]) for c in cands], {}, **batch_kwargs)
     torch.manual_seed(0)
     model = T.build_model(conf, teacher, gm, 64)
     T.init_heads(conf, model, teacher, gm)
@@ -87,8 +90,8 @@ def test_keypoint_local_loss_falls_against_a_fixed_projected_reference(dataset, 
     assert 0 < K <= 64 and batch["kp_descriptors"].shape == (2, 64, K) and batch["kp_valid"].shape == (2, K)
     assert batch["kp_valid"].any(1).all()
     with pytest.raises(ValueError, match="local_at"):
-        T.distillation_loss(model(batch), batch, {**conf["loss"], "local_at": "pixels"})
-    cells = T.distillation_loss(model(batch), batch, {**conf["loss"], "local_at": "cells"})
+        L.distillation_loss(model(batch), batch, {**conf["loss"], "local_at": "pixels"})
+    cells = L.distillation_loss(model(batch), batch, {**conf["loss"], "local_at": "cells"})
     assert "local_projected" in cells and cells["local"] != cells["local_projected"]
     history = _train_steps(model, batch, conf["loss"])
     assert history[-1]["local"] < history[0]["local"], history
@@ -96,7 +99,7 @@ def test_keypoint_local_loss_falls_against_a_fixed_projected_reference(dataset, 
     if keypoint_loss == "contrastive":
         assert {"local_distance", "local_projected_contrastive"} <= set(history[0])
     with pytest.raises(ValueError, match="keypoint_loss"):
-        T.distillation_loss(model(batch), batch, {**conf["loss"], "keypoint_loss": "triplet"})
+        L.distillation_loss(model(batch), batch, {**conf["loss"], "keypoint_loss": "triplet"})
 
 
 def test_keypoint_contrastive_ranks_the_own_teacher_descriptor_and_ignores_padding():
@@ -105,12 +108,12 @@ def test_keypoint_contrastive_ranks_the_own_teacher_descriptor_and_ignores_paddi
     valid = torch.ones(2, 10, dtype=torch.bool)
     valid[1, 7:] = False
     noisy = torch.nn.functional.normalize(target + 0.3 * torch.randn(2, 16, 10, generator=g), dim=1)
-    own = T.keypoint_contrastive(noisy, target, valid, 0.05)
-    swapped = T.keypoint_contrastive(noisy.roll(1, dims=2), target, valid, 0.05)  # each picks a neighbour's
+    own = L.keypoint_contrastive(noisy, target, valid, 0.05)
+    swapped = L.keypoint_contrastive(noisy.roll(1, dims=2), target, valid, 0.05)  # each picks a neighbour's
     assert own < swapped
     padded = noisy.clone()
     padded[1, :, 7:] = torch.randn(16, 3, generator=g)  # padding keypoints change nothing
-    assert T.keypoint_contrastive(padded, target, valid, 0.05) == pytest.approx(float(own))
+    assert L.keypoint_contrastive(padded, target, valid, 0.05) == pytest.approx(float(own))
 
 
 @pytest.mark.slow
@@ -153,13 +156,13 @@ def test_finetune_never_uses_target_as_source(dataset, tmp_path, monkeypatch):
              if parse_cutout_name(n).scan == first_scan and parse_cutout_name(n).pitch == 0]
     assert len(names) == 12
     seen = []
-    make_batch = T.make_batch
+    make_batch = D.make_batch
 
     def spy(frames, targets, sources, *args):
         seen.extend((frames.views[t].name, [frames.views[s].name for s in ss]) for t, ss in zip(targets, sources))
         return make_batch(frames, targets, sources, *args)
 
-    monkeypatch.setattr(T, "make_batch", spy)
+    monkeypatch.setattr(T, "make_batch", spy)  # where train_stage looks it up
     conf = _conf(dataset)
     conf["data"]["scannet_dir"] = None
     conf["finetune"] = {"names": names, "val_frame_every": 4, "epochs": 1, "pairs_per_epoch": 4,
@@ -182,13 +185,13 @@ def test_finetune_never_uses_target_as_source(dataset, tmp_path, monkeypatch):
 def test_loss_plot_draws_the_curves_of_the_log(tmp_path):
     epochs = [{"epoch": i, "train_total": 5.0 - 0.3 * i, "val_total": 5.2 - 0.2 * i, "train_local": 3.0 - 0.2 * i}
               for i in range(4)]
-    path = T.plot_losses(epochs, tmp_path / "x.png", "pretrain")
+    path = plot_losses(epochs, tmp_path / "x.png", "pretrain")
     img = cv2.imread(str(path))
     assert img.shape == (420, 720, 3) and not (tmp_path / "x.png.tmp").exists()
     red = (img[..., 2] > 150) & (img[..., 0] < 90) & (img[..., 1] < 90)  # train_local's colour; no global curve
     blue = (img[..., 0] > 150) & (img[..., 2] < 60)
     assert red.sum() > 200 and blue.sum() == 0
-    one = cv2.imread(str(T.plot_losses(epochs[:1], tmp_path / "one.png")))  # one epoch: points, no error
+    one = cv2.imread(str(plot_losses(epochs[:1], tmp_path / "one.png")))  # one epoch: points, no error
     assert one is not None
 
 
@@ -205,11 +208,11 @@ def _ri_conf(dataset, **train):
 def test_render_image_fixed_batch_loss_decreases(dataset):
     conf = T.load_conf(_ri_conf(dataset))
     teacher = T.get_model("xfeat")({**conf["teachers"]["local"], "dense": True}).eval().requires_grad_(False)
-    views, groups, orders, train_m, *_ = T._scannet_frames(conf)
-    frames = T.FrameSet(views, groups, orders, (160, 120), teacher, "cpu")
+    views, groups, orders, train_m, *_ = D._scannet_frames(conf)
+    frames = D.FrameSet(views, groups, orders, (160, 120), teacher, "cpu")
     targets = [int(i) for i in np.flatnonzero(train_m)[:2]]
-    cands = [T.neighbour_candidates(frames, t, train_m, 10, 1.5, 0.5, 8) for t in targets]
-    batch = T.make_batch(frames, targets, [list(c[:3]) for c in cands], {})
+    cands = [D.neighbour_candidates(frames, t, train_m, 10, 1.5, 0.5, 8) for t in targets]
+    batch = D.make_batch(frames, targets, [list(c[:3]) for c in cands], {})
     assert batch["target_image"].shape == batch["image"].shape == (2, 3, 96, 160)
     # the target image is what the teacher's map was computed on
     assert torch.allclose(teacher.dense_forward(batch["target_image"])[0], batch["target_dense"], atol=1e-4)
@@ -220,7 +223,7 @@ def test_render_image_fixed_batch_loss_decreases(dataset):
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     history = []
     for _ in range(6):
-        losses = T.render_image_loss(model(batch), batch, conf["loss"], teacher)
+        losses = L.render_image_loss(model(batch), batch, conf["loss"], teacher)
         opt.zero_grad()
         losses["total"].backward()
         opt.step()

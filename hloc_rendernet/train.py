@@ -359,16 +359,10 @@ def _mean(sums: dict) -> dict:
 # Training
 
 
-def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: torch.device, resume: bool,
-                init: Optional[Path] = None) -> Path:
-    """Run (or resume) one stage; returns its checkpoint_last.pt."""
-    stage_dir = Path(stage_dir)
-    stage_dir.mkdir(parents=True, exist_ok=True)
-    seed = int(conf["seed"])
-    sid = STAGES[stage]
-    sc = _stage_conf(conf, stage)
-    names = _teacher_names(conf)
-    ckpt_path = stage_dir / CHECKPOINT
+def _stage_start(stage: str, conf: dict, ckpt_path: Path, resume: bool, init: Optional[Path],
+                 names: dict) -> tuple[Optional[dict], Optional[dict], str]:
+    """(the checkpoint the stage resumes from or None, the checkpoint ``init`` it starts from or None, the conf's
+    model architecture), after the checks of their teachers and architectures."""
     state = None
     if resume and ckpt_path.exists():
         state = _check_resume(stage, conf, ckpt_path)
@@ -384,9 +378,12 @@ def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: 
         if ck is not None and _checkpoint_architecture(ck) != arch:
             raise ValueError(f"{stage}: cannot {what} {path}: it is a {_checkpoint_architecture(ck)!r} checkpoint, "
                              f"the conf trains model.architecture {arch!r}")
-    seed_everything(seed + sid)
+    return state, init_ckpt, arch
 
-    # Frames and pairs.
+
+def _stage_pairs(stage: str, conf: dict, stage_dir: Path, sc: dict, local_teacher, device: torch.device):
+    """(frames, source candidates {"train" | "val": {target: candidates}}, training targets, validation targets)
+    of a stage (sc: its :func:`_stage_conf`): the targets are the frames of each split with a neighbour."""
     if stage == "pretrain":
         views, groups, orders, train_m, val_m, val_src = _scannet_frames(conf)
     else:
@@ -404,13 +401,17 @@ def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: 
                          f"(min_cos {sc['min_cos']}, frame_window {sc['frame_window']}) among {len(frames)} frames")
     logger.info("%s: %d frames, %d training and %d validation targets with sources.", stage, len(frames),
                 len(train_targets), len(val_targets))
+    return frames, cand, train_targets, val_targets
 
-    # Teachers and model.
-    gm = _global_model(conf, stage, stage_dir, frames, train_targets, seed, resumed=state is not None)
-    names["global_fitted_on"] = gm.fitted_on
-    n = frames.record(int(train_targets[0]))["dense"].shape[0]
-    render_image = arch == "render_image"
-    model = build_render_image_model(conf, n) if render_image else build_model(conf, local_teacher, gm, n)
+
+def _stage_model(stage: str, conf: dict, descriptor_dim: int, local_teacher, gm: GlobalModel, state: Optional[dict],
+                 init_ckpt: Optional[dict], init: Optional[Path], render_image: bool):
+    """The stage's model (RenderImageNet if render_image, else RenderNet): the resumed checkpoint's (state), else
+    initialised from init_ckpt (the checkpoint ``init``) where given, then the teachers' heads (:func:`init_heads`)."""
+    if render_image:
+        model = build_render_image_model(conf, descriptor_dim)
+    else:
+        model = build_model(conf, local_teacher, gm, descriptor_dim)
     if state is not None:
         model.load_state_dict(state["model"])
         for f in state.get("frozen", []):
@@ -425,6 +426,31 @@ def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: 
             logger.info("%s: initialised from %s%s.", stage, init, f" (re-initialised {dropped})" if dropped else "")
         if not render_image:
             init_heads(conf, model, local_teacher, gm)
+    return model
+
+
+def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: torch.device, resume: bool,
+                init: Optional[Path] = None) -> Path:
+    """Run (or resume) one stage; returns its checkpoint_last.pt."""
+    stage_dir = Path(stage_dir)
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    seed = int(conf["seed"])
+    sid = STAGES[stage]
+    sc = _stage_conf(conf, stage)
+    names = _teacher_names(conf)
+    ckpt_path = stage_dir / CHECKPOINT
+    state, init_ckpt, arch = _stage_start(stage, conf, ckpt_path, resume, init, names)
+    seed_everything(seed + sid)
+
+    # Frames and pairs.
+    frames, cand, train_targets, val_targets = _stage_pairs(stage, conf, stage_dir, sc, local_teacher, device)
+
+    # Teachers and model.
+    gm = _global_model(conf, stage, stage_dir, frames, train_targets, seed, resumed=state is not None)
+    names["global_fitted_on"] = gm.fitted_on
+    n = frames.record(int(train_targets[0]))["dense"].shape[0]
+    render_image = arch == "render_image"
+    model = _stage_model(stage, conf, n, local_teacher, gm, state, init_ckpt, init, render_image)
     model = model.to(device).train()
     opt = torch.optim.Adam(_trainable(model), lr=float(sc["lr"]),
                            weight_decay=float(conf["train"]["weight_decay"]))

@@ -27,6 +27,7 @@ keypoints (:func:`keypoint_contrastive`, ``loss.temperature``): each revised des
 teacher descriptor than the other keypoints' ones, the decision nearest-neighbour matching makes; it then also
 logs ``local_distance`` and ``local_projected_contrastive``. Every batch with projected keypoints also logs
 ``local_projected``, the same keypoint distance for d_proj itself (RenderNet_L unchanged): the revision helps
+where ``local`` at keypoints falls below it. ``confs/train_cpu.yaml`` (the pipelines' conf) trains the
 contrastive keypoint loss; :data:`default_conf` (the training conf's ``loss`` section) and
 ``confs/train_paper.yaml`` keep the paper's cell loss.
 

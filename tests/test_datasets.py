@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import scipy.io
 
+from hloc_rendernet.datasets import cutout_poses
 from hloc_rendernet.datasets import inloc as inloc_mod
 from hloc_rendernet.datasets.inloc import InLocDataset, image_size, parse_cutout_name
 from hloc_rendernet.datasets.scannet import ScanNetScene, list_scenes
@@ -193,8 +194,8 @@ def test_planar_cutout_borrows_scan_intrinsics(dataset_dir):
     assert name in truth  # replaces the cutout at yaw 0, pitch 0 of scan 024
     assert np.allclose(xyz[..., 0], 5.0)
     ds = InLocDataset(root)
-    with pytest.raises(inloc_mod.DegenerateGeometryError):
-        inloc_mod.fit_camera(ds.load_xyzcut(name))
+    with pytest.raises(cutout_poses.DegenerateGeometryError):
+        cutout_poses.fit_camera(ds.load_xyzcut(name))
     camera, cam_from_world, rmse = ds.cutout_pose(name)
     assert rmse < 1e-3
     assert np.allclose(camera_matrix(camera), K_SQUARE, atol=1e-6)

@@ -152,14 +152,15 @@ def test_atomic_h5_keeps_record_and_checkpoints(tmp_path):
 def test_pose_cache_carries_a_record_and_refuses_a_users_file(small, tmp_path):
     """Obs. 6: inloc-cutout-poses.json: ours carries a record; a user's file of that name (or an unreadable one) is
     refused and left as it is; ours of another pose-recovery version is recomputed."""
+    from hloc_rendernet.datasets import cutout_poses
     from hloc_rendernet.datasets import inloc as inloc_mod
-    path = tmp_path / inloc_mod.POSE_CACHE_FILE
-    cache = inloc_mod._PoseCache(path, small["root"])
-    cache.put("database/cutouts/x.jpg", {"version": inloc_mod.POSE_METHOD_VERSION, "camera": {}})
+    path = tmp_path / cutout_poses.POSE_CACHE_FILE
+    cache = cutout_poses._PoseCache(path, small["root"])
+    cache.put("database/cutouts/x.jpg", {"version": cutout_poses.POSE_METHOD_VERSION, "camera": {}})
     cache.flush()
     data = json.loads(path.read_text())
-    assert data["provenance"]["step"] == inloc_mod.POSE_CACHE_STEP
-    assert set(inloc_mod._PoseCache(path, small["root"]).entries) == {"database/cutouts/x.jpg"}
+    assert data["provenance"]["step"] == cutout_poses.POSE_CACHE_STEP
+    assert set(cutout_poses._PoseCache(path, small["root"]).entries) == {"database/cutouts/x.jpg"}
     for mine in ('{"version": 1, "datasets": {}}', "not json", '{"provenance": {"step": "evaluate"}}'):
         path.write_text(mine)
         with pytest.raises(ProvenanceError) as e:
@@ -167,7 +168,7 @@ def test_pose_cache_carries_a_record_and_refuses_a_users_file(small, tmp_path):
         assert str(path) in _one_line(e) and "never overwritten" in str(e.value)
         assert path.read_text() == mine
     path.write_text(json.dumps({**data, "version": -1}))
-    assert inloc_mod._PoseCache(path, small["root"]).entries == {}
+    assert cutout_poses._PoseCache(path, small["root"]).entries == {}
 
 
 @pytest.mark.slow

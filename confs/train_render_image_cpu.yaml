@@ -5,7 +5,7 @@
 # ScanNet-layout sequences, scene0001_00 held out for the validation loss; add `--finetune datasets/demo` to
 # fine-tune on the demo database's cutouts). The checkpoints are for build_virtual_db --mode render_image.
 # Loss: L1 between the synthesised and the real target image over all pixels + feature_weight x the masked L2
-# between XFeat's dense maps of the synthesised and of the real image (see hloc_rendernet/train.py).
+# between XFeat's dense maps of the synthesised and of the real image (see hloc_rendernet/train_losses.py).
 # 2 epochs x 100 steps of batch 2 at 320 x 240 (network size 320 x 224): 1.5 - 4 s a step on one (shared) core.
 seed: 0
 data:

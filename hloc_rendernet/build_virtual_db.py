@@ -99,6 +99,7 @@ from . import virtual_views as vv
 from .conf import merge_conf
 from .extract_features import load_image, read_image
 from .extract_global import model_path_of
+from .geometry import view_distance
 from .io import FormatError, atomic_h5, list_h5_names, open_h5, require_file, write_group
 from .render import SourceView, render, select_sources
 from .rendernet import KEYPOINT_FORMS, keypoint_descriptors, load_checkpoint, load_model
@@ -458,7 +459,7 @@ class SourceProvider:
         return self._floors[floor]
 
     def choose(self, view: dict) -> list[str]:
-        """Names of the sources of a view: those qualifying for select_sources, best by distance + angle."""
+        """Names of the sources of a view: those qualifying for select_sources, best by :func:`view_distance`."""
         names, poses = self.candidates(view.get("floor"))
         T = np.asarray(view["cam_from_world"], np.float64)
         c = self.conf
@@ -467,7 +468,7 @@ class SourceProvider:
         R, t = poses[idx, :3, :3], poses[idx, :3, 3]
         centers = -np.einsum("nji,nj->ni", R, t)
         c_t = -T[:3, :3].T @ T[:3, 3]
-        score = np.linalg.norm(centers - c_t, axis=1) + c["angle_weight"] * (1 - R[:, 2, :] @ T[2, :3])
+        score = view_distance(centers, R[:, 2, :], c_t, T[2, :3], c["angle_weight"])
         return [names[i] for i in idx[np.argsort(score, kind="stable")][: int(c["num_sources"])]]
 
     def teacher(self):

@@ -70,6 +70,16 @@ def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
     return -R.T @ t
 
 
+def view_distance(centers: np.ndarray, axes: np.ndarray, center: np.ndarray, axis: np.ndarray,
+                  angle_weight: float) -> np.ndarray:
+    """How far views are from a view, to rank them: ``|c - c_view| + angle_weight (1 - cos)`` of the optical axes.
+
+    centers, axes: (M, 3) camera centres and optical axes (unit) in the world; center, axis: (3,) the view's.
+    Returns (M,), in metres plus ``angle_weight`` metres per unit of (1 - cos).
+    """
+    return np.linalg.norm(centers - center, axis=1) + angle_weight * (1 - axes @ axis)
+
+
 def qvec_to_rotmat(qvec) -> np.ndarray:
     """Rotation matrix from a (w, x, y, z) quaternion."""
     w, x, y, z = np.asarray(qvec, dtype=np.float64)

@@ -58,7 +58,7 @@ import numpy as np
 from . import logger
 from .datasets.inloc import parse_cutout_name
 from .geometry import (SUPPORTED_MODELS, camera_center, camera_matrix, look_at_rotation, pose_matrix,
-                       qvec_to_rotmat, rotmat_to_qvec)
+                       qvec_to_rotmat, rotmat_to_qvec, view_distance)
 from .conf import merge_conf
 from .io import VIRTUAL_PREFIX, FormatError, camera_model_params
 
@@ -438,7 +438,7 @@ class DatabaseGeometry:
         """The k cutouts of the view's floor nearest by ``|c - c_view| + angle_weight (1 - cos)`` of the axes."""
         f = self.floor(self.floor_of(view))
         T = np.asarray(view["cam_from_world"])
-        score = np.linalg.norm(f["centers"] - camera_center(T), axis=1) + angle_weight * (1 - f["forward"] @ T[2, :3])
+        score = view_distance(f["centers"], f["forward"], camera_center(T), T[2, :3], angle_weight)
         return [f["names"][i] for i in np.argsort(score, kind="stable")[:k]]
 
 

@@ -72,8 +72,8 @@ Streaming and resuming
     counts as done only when features.h5, global-feats.h5 and virtual-geometry.h5 all have its group (each
     written atomically with :func:`io.write_group`); done views are skipped unless ``overwrite``.
 
-:func:`network_inputs` builds RenderNet's input from a render (the image resized to the teacher's network
-size): training should use the same function so that train and build see the same inputs.
+:func:`rendernet.network_inputs` builds RenderNet's input from a render (the image resized to the teacher's
+network size), as training does.
 """
 
 from __future__ import annotations
@@ -102,8 +102,7 @@ from .extract_global import model_path_of
 from .geometry import view_distance
 from .io import FormatError, atomic_h5, list_h5_names, open_h5, require_file, write_group
 from .render import SourceView, render, select_sources
-from .rendernet import KEYPOINT_FORMS, keypoint_descriptors, load_checkpoint, load_model
-from .rendernet import network_inputs as rendernet_inputs
+from .rendernet import KEYPOINT_FORMS, keypoint_descriptors, load_checkpoint, load_model, network_inputs
 from .teachers.base_model import BaseModel
 from .teachers.global_descriptors import GlobalModel
 from .teachers.xfeat import XFeat, sample_dense_descriptors
@@ -274,12 +273,6 @@ def load_render_image_net(path, expected_teachers=None, map_location="cpu") -> t
 
 # ---------------------------------------------------------------------------------------------
 # Inputs, checks
-
-
-def network_inputs(rendered: dict, camera: dict) -> dict:
-    """RenderNet's input (batch of one) from one render, with ``size`` (W, H) of the virtual image;
-    see :func:`rendernet.network_inputs`."""
-    return {**rendernet_inputs([rendered]), "size": (int(camera["width"]), int(camera["height"]))}
 
 
 def _pose_key(view: dict) -> str:
@@ -533,7 +526,7 @@ class Describer:
     @torch.no_grad()
     def __call__(self, rendered: dict, camera: dict) -> tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
         """(local descriptors (n, M) float32, global descriptor (D,) float32, dense map (n, h, w) or None)."""
-        inp = network_inputs(rendered, camera)
+        inp = network_inputs([rendered], (camera["width"], camera["height"]))
         size = inp.pop("size")
         kp = rendered["keypoints"][None].float()
         gm = self.global_model

@@ -37,12 +37,12 @@ from typing import Optional
 import numpy as np
 import torch
 
-from .build_virtual_db import SourceProvider, network_inputs, rendernet_local_descriptors
+from .build_virtual_db import SourceProvider, rendernet_local_descriptors
 from .build_virtual_db import default_conf as build_conf
 from .conf import merge_conf
 from .geometry import reprojection_inliers, scale_camera
 from .render import render
-from .rendernet import load_model
+from .rendernet import load_model, network_inputs
 from .teachers import get_model
 
 default_conf = {
@@ -117,7 +117,7 @@ class PoseRefiner:
         out = render(camera, cam_from_world, [self.provider.get(n) for n in names], self.render_conf)
         kp = out["keypoints"].float()
         if self.net is not None and len(kp):
-            inp = network_inputs(out, camera)
+            inp = network_inputs([out], (camera["width"], camera["height"]))
             size = inp.pop("size")
             desc = rendernet_local_descriptors(self.net, self.net(inp), out, kp[None], size,
                                                self.conf["local_descriptors"])

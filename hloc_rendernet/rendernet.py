@@ -529,13 +529,15 @@ def keypoint_descriptors(dense: torch.Tensor, features: torch.Tensor, feature_ma
 # Checkpoints
 
 
-def network_inputs(renders: list[dict]) -> dict:
+def network_inputs(renders: list[dict], size=None) -> dict:
     """RenderNet's batched input from render.py outputs of same-size targets.
 
     The feature grid (h, w) fixes the network size (8h, 8w) (the teacher's: sides rounded down
     to multiples of 32); I_p is resized to it bilinearly (as XFeat resizes a real image), its
     mask by nearest neighbour, and I_p is zeroed outside the mask. Returns ``image`` (B, 3, 8h, 8w),
-    ``image_mask`` (B, 1, 8h, 8w), ``features`` (B, n, h, w), ``feature_mask`` (B, 1, h, w).
+    ``image_mask`` (B, 1, 8h, 8w), ``features`` (B, n, h, w), ``feature_mask`` (B, 1, h, w), and with
+    ``size`` (W, H) of the target images, ``size`` as ints. Training and the virtual views (build_virtual_db,
+    pose_refinement) use this one function, so that they see the same inputs.
     """
     image = torch.stack([r["image"] for r in renders]).float()
     image_mask = torch.stack([r["image_mask"] for r in renders])[:, None].float()
@@ -546,7 +548,10 @@ def network_inputs(renders: list[dict]) -> dict:
         image = F.interpolate(image, (8 * h, 8 * w), mode="bilinear", align_corners=False)
         image_mask = F.interpolate(image_mask, (8 * h, 8 * w), mode="nearest")
         image = image * image_mask
-    return {"image": image, "image_mask": image_mask, "features": features, "feature_mask": feature_mask}
+    out = {"image": image, "image_mask": image_mask, "features": features, "feature_mask": feature_mask}
+    if size is not None:
+        out["size"] = (int(size[0]), int(size[1]))
+    return out
 
 
 def _plain(x, where: str = "value"):

@@ -14,7 +14,7 @@ from hloc_rendernet import virtual_views as V
 from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.geometry import camera_matrix
 from hloc_rendernet.render import render
-from hloc_rendernet.rendernet import RenderNet, load_model, save_checkpoint
+from hloc_rendernet.rendernet import RenderNet, load_model, network_inputs, save_checkpoint
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 
 from conftest import TruePoses
@@ -237,7 +237,7 @@ def test_raw_global_target_is_whitened_like_the_real_ones(env, tmp_path):
     # it is the database's whitening applied to RenderNet_G's raw output
     provider = B.SourceProvider(env["dataset"], feats, B.default_conf, torch.device("cpu"))
     out = render(view["camera"], view["cam_from_world"], [provider.get(n) for n in provider.choose(view)])
-    inp = B.network_inputs(out, view["camera"])
+    inp = network_inputs([out], (view["camera"]["width"], view["camera"]["height"]))
     inp.pop("size")
     net, _ = load_model(ckpt)
     with torch.no_grad():

@@ -33,7 +33,7 @@ so that is its true correspondence). ``available`` counts the projected keypoint
 Global: cosine of RenderNet_G's descriptor (in the database's space, as build_virtual_db makes it: raw targets
 whitened with the database's fitted model, whitened ones checked with ``match_global_space``) to the global
 descriptor of the real target in global-feats.h5, and R@1: the real target is the nearest of all real database
-descriptors; beside the fitted global model applied to the projected features (``projected_global: teacher``).
+descriptors; beside the fitted global model applied to the projected features (``global_descriptor: teacher``).
 Where a checkpoint's global space does not match the database's (``check_teachers``, ``global_target``,
 ``match_global_space`` of build_virtual_db raise), only its local rows are reported, with the reason.
 
@@ -66,7 +66,7 @@ from hloc_rendernet.teachers.xfeat import sample_dense_descriptors
 PROJECTED = "projected (w/o local)"
 PROJECTED_MAP = "projected map F_p"
 TEACHER = "teacher (real image)"
-PROJECTED_GLOBAL = "global teacher on F_p (projected_global: teacher)"
+PROJECTED_GLOBAL = "global teacher on F_p (global_descriptor: teacher)"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -273,7 +273,7 @@ def main(dataset_dir: Optional[Path], features: Path, checkpoints: Sequence[Path
             real_global = (db, np.stack([fd[n]["global_descriptor"][()].astype(np.float32) for n in db]))
 
     provider = HeldOutSources(dataset, features, conf, device)
-    teacher_global = B.Describer("projected", None, gmodel, None, {**conf, "projected_global": "teacher"}, device) \
+    teacher_global = B.Describer("projected", None, gmodel, None, {**conf, "global_descriptor": "teacher"}, device) \
         if gmodel is not None else None
     matcher = get_model(match_features.confs["NN-mutual"]["model"]["name"])(
         match_features.confs["NN-mutual"]["model"]).eval()

@@ -38,10 +38,12 @@ projected keypoints (:func:`render.render`), run RenderNet_G / RenderNet_L, and 
 Modes (the ablations)
     ``rendernet`` (default): local descriptors from RenderNet_L (``local_descriptors``: by default the
         keypoint correction, the source's descriptor plus RenderNet_L's change of F_p at the keypoint, read
-        only where F_p exists), global from RenderNet_G.
+        only where F_p exists), global from RenderNet_G, or with ``global_descriptor: teacher`` the fitted
+        global model applied to the view's revised features (VLAD of RenderNet_L's keypoint descriptors, GeM of
+        its map).
     ``projected``: the local descriptors are those projected from the sources without revision (the paper's
         "w/o local": ``render()['descriptors']``, exactly); the global descriptor is still RenderNet_G's (the
-        paper removes only the local revision), or with ``projected_global: teacher`` the fitted global model
+        paper removes only the local revision), or with ``global_descriptor: teacher`` the fitted global model
         applied to the projected features (VLAD of the projected descriptors, GeM of the valid cells of F_p),
         which needs no checkpoint.
     ``render_image`` (RenderImageNet): a network with RenderNet's input (I_p, F_p and their masks) synthesises
@@ -129,10 +131,11 @@ default_conf = {
     "min_keypoints": 1,         # views with fewer projected keypoints are skipped (logged)
     "source_cache": 16,         # SourceViews kept in memory
     "source_resize_max": 1024,  # XFeat's input size for a source's dense map when features.h5 has none
-    "projected_global": "rendernet",  # projected mode: 'rendernet' (RenderNet_G) or 'teacher' (see above)
-    # rendernet mode, global descriptor: 'rendernet_g' (RenderNet_G, the paper) or 'teacher' (the fitted global
-    # model on the view's revised local features: VLAD of RenderNet_L's keypoint descriptors, GeM of its map)
-    "rendernet_global": "rendernet_g",
+    # rendernet and projected modes, global descriptor: 'rendernet_g' (RenderNet_G, the paper) or 'teacher' (the
+    # fitted global model on the view's local features: VLAD of its keypoint descriptors, GeM of its map; the
+    # revised ones of RenderNet_L in rendernet mode, the projected ones in projected mode, which then needs no
+    # checkpoint)
+    "global_descriptor": "rendernet_g",
     "global_target": None,      # None: from the checkpoint, else by dimension; 'raw' or 'whitened' to force
     "validate": True,           # virtual_views.filter_valid on the views (sampled or from a file)
     "render": {},               # render conf, over the checkpoint's conf['render'] (if any)
@@ -148,6 +151,7 @@ default_conf = {
     "local_descriptors": "keypoint_correction",
 }
 LOCAL_DESCRIPTORS = KEYPOINT_FORMS + ("dense",)
+GLOBAL_DESCRIPTORS = ("rendernet_g", "teacher")
 
 
 def rendernet_local_descriptors(net, pred: dict, rendered: dict, keypoints: torch.Tensor, size,
@@ -534,7 +538,7 @@ class Describer:
             pred = self.net(inp)
             dense = pred["dense_descriptors"]
             desc = rendernet_local_descriptors(self.net, pred, rendered, kp, size, self.conf["local_descriptors"])
-            if self.conf["rendernet_global"] == "teacher":
+            if self.conf["global_descriptor"] == "teacher":
                 raw = gm.aggregate(desc.cpu().numpy() if gm.kind == "vlad" else dense[0].cpu().numpy())
                 glob = gm.transform(raw[None])[0]
             else:
@@ -542,7 +546,7 @@ class Describer:
             return desc.cpu().numpy(), glob, dense[0].cpu().numpy()
         if self.mode == "projected":
             desc = rendered["descriptors"].float()
-            if self.conf["projected_global"] == "teacher":
+            if self.conf["global_descriptor"] == "teacher":
                 if gm.kind == "vlad":
                     raw = gm.aggregate(desc.cpu().numpy())
                 else:
@@ -583,8 +587,7 @@ def global_source_of(mode: str, conf: dict) -> str:
     """Where a mode's global descriptor comes from (the groups' ``global_source`` attribute)."""
     if mode == "render_image":
         return "teacher on the synthesised image"
-    key = "rendernet_global" if mode == "rendernet" else "projected_global"
-    return "teacher" if conf[key] == "teacher" else "rendernet_g"
+    return "teacher" if conf["global_descriptor"] == "teacher" else "rendernet_g"
 
 
 def _check_existing(features: Path, done: set[str], mode: str, teacher: Optional[str], global_source: str = None):
@@ -657,8 +660,8 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     conf = {**merge_conf(default_conf, conf, "build_virtual_db", whole=("teacher",)), "mode": mode}
     if mode not in MODES:
         raise ValueError(f"Unknown mode {mode!r} (expected one of {MODES})")
-    if conf["rendernet_global"] not in ("rendernet_g", "teacher"):
-        raise ValueError(f"rendernet_global must be 'rendernet_g' or 'teacher', not {conf['rendernet_global']!r}")
+    if conf["global_descriptor"] not in GLOBAL_DESCRIPTORS:
+        raise ValueError(f"global_descriptor must be one of {GLOBAL_DESCRIPTORS}, not {conf['global_descriptor']!r}")
     global_source = global_source_of(mode, conf)
     features, global_features, outputs = Path(features), Path(global_features), Path(outputs)
     require_file(features, "features file")
@@ -681,7 +684,7 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
                           f"({gmodel.dim},): they do not belong together")
 
     device = torch.device(conf["device"] or ("cuda" if torch.cuda.is_available() else "cpu"))
-    needs_net = mode == "rendernet" or mode == "render_image" or conf["projected_global"] == "rendernet"
+    needs_net = mode == "rendernet" or mode == "render_image" or conf["global_descriptor"] == "rendernet_g"
     net, ckpt, target, teacher_names = None, {}, None, {}
     if mode == "render_image":
         net, ckpt = load_render_image_net(checkpoint)
@@ -689,7 +692,7 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     elif needs_net:
         if checkpoint is None:
             raise ValueError(f"mode {mode!r} needs a RenderNet checkpoint (projected mode without one: "
-                             "conf projected_global='teacher')")
+                             "conf global_descriptor='teacher')")
         require_file(Path(checkpoint), "RenderNet checkpoint")
         if (load_checkpoint(checkpoint).get("model_conf") or {}).get("architecture") == "render_image":
             raise ValueError(f"{checkpoint} is a RenderImageNet checkpoint: use it with mode 'render_image'")
@@ -821,7 +824,7 @@ if __name__ == "__main__":
     parser.add_argument("--checkpoint", type=Path, help="RenderNet (or RenderImageNet for render_image) checkpoint")
     parser.add_argument("--outputs", type=Path, required=True)
     parser.add_argument("--mode", default="rendernet", choices=MODES)
-    parser.add_argument("--projected_global", default="rendernet", choices=["rendernet", "teacher"])
+    parser.add_argument("--global_descriptor", default=default_conf["global_descriptor"], choices=GLOBAL_DESCRIPTORS)
     parser.add_argument("--poses", type=Path, help="virtual views from this file instead of sampling")
     parser.add_argument("--virtual_conf", type=Path, help="virtual views YAML (default: confs/virtual_views.yaml)")
     parser.add_argument("--floors", nargs="*")
@@ -831,7 +834,7 @@ if __name__ == "__main__":
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     main(args.dataset, args.features, args.global_features, args.checkpoint, args.outputs, args.mode, args.poses,
-         args.overwrite, {"projected_global": args.projected_global, "num_sources": args.num_sources,
+         args.overwrite, {"global_descriptor": args.global_descriptor, "num_sources": args.num_sources,
                           "validate": not args.no_validate},
          floors=args.floors, virtual_conf=vv.load_conf(args.virtual_conf), global_model=args.global_model,
          max_views=args.max_views)

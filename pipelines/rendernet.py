@@ -40,7 +40,7 @@ from pipelines import inloc
 # The global descriptor of a virtual view (``build``): by default the database's global teacher (VLAD) on the
 # view's own local descriptors (RenderNet_L's revised ones; the projected ones for "w/o local"), since the learned
 # RenderNet_G does not learn our database-fitted VLAD (see the README): its row is kept beside them.
-TEACHER_GLOBAL = {"rendernet_global": "teacher", "projected_global": "teacher"}
+TEACHER_GLOBAL = {"global_descriptor": "teacher"}
 # The PnP of the VA rows (over localize.confs["inloc"]): besides the pooled RANSAC, one RANSAC per retrieved view,
 # the hypothesis most pooled correspondences agree with kept (localize.estimate_pose). Chosen on the development
 # set (the demo seeds); the "Baseline (per-view hypotheses)" row gives the stock baseline the same PnP, so that
@@ -89,7 +89,7 @@ ROWS = {
     "VA (RenderNet w/o finetune)": _va("rendernet", "pretrain"),
     # not rows of the paper: retrieval of the virtual views by the learned RenderNet_G (the paper's design), and
     # the baseline with the VA rows' PnP
-    "VA (RenderNet, learned RenderNet_G)": _va("rendernet", build={"rendernet_global": "rendernet_g"}, tag="-g"),
+    "VA (RenderNet, learned RenderNet_G)": _va("rendernet", build={"global_descriptor": "rendernet_g"}, tag="-g"),
     "Baseline (per-view hypotheses)": Row("baseline"),
     # the other retrieval of VA (pairs_from_retrieval.augment): the Baseline's real top-k kept, the virtual views of
     # the joint ranking added (issue 13's va_retrieval: augment; the rows above are its "joint", the paper's)

@@ -203,7 +203,7 @@ def test_projected_mode_descriptors_are_the_rendered_ones(env, tmp_path):
                conf={"validate": False})
     # the teacher variant of the global descriptor needs no checkpoint and lands in the real space
     f2, g2, _ = _build(env, tmp_path / "teacher", mode="projected", views=[view], ckpt=None,
-                       conf={"validate": False, "projected_global": "teacher"})
+                       conf={"validate": False, "global_descriptor": "teacher"})
     with h5py.File(g2, "r") as fd:
         d = fd[view["name"]]["global_descriptor"][()].astype(np.float32)
     assert d.shape == (env["gmodel"].dim,) and abs(np.linalg.norm(d) - 1) < 1e-2

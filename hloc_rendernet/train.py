@@ -89,7 +89,7 @@ Devices. CUDA when available (``train.device: auto``), with mixed precision (``t
 
 RenderImageNet (``model: {architecture: render_image}``, confs/train_render_image_cpu.yaml). The same script,
 pairs, batches, stages, checkpoints, resume and fine-tuning train the paper's ablation baseline
-:class:`~hloc_rendernet.build_virtual_db.RenderImageNet` instead (the other ``model`` keys are its conf: channels,
+:class:`~hloc_rendernet.render_image_net.RenderImageNet` instead (the other ``model`` keys are its conf: channels,
 levels, ...): from the same input (I_p, F_p and their masks) it synthesises the image, on which the local teacher
 then runs (build_virtual_db's ``render_image`` mode). Its loss (:func:`render_image_loss`) is
 
@@ -149,6 +149,7 @@ from .extract_features import read_image
 from .extract_global import names_tag
 from .geometry import scale_camera
 from .render import SourceView, render_batch, select_sources
+from .render_image_net import RenderImageNet
 from .rendernet import (RenderNet, keypoint_descriptors, load_checkpoint, network_inputs, save_checkpoint,
                         whitening_head, xfeat_descriptor_head)
 from .teachers import get_model
@@ -600,7 +601,6 @@ def _checkpoint_architecture(ckpt: dict) -> str:
 
 def build_render_image_model(conf: dict, descriptor_dim: int):
     """RenderImageNet from the ``model`` conf (its own keys), for teacher maps of ``descriptor_dim`` channels."""
-    from .build_virtual_db import RenderImageNet
     return RenderImageNet({**conf["model"], "architecture": "render_image", "descriptor_dim": descriptor_dim})
 
 

@@ -14,6 +14,7 @@ from hloc_rendernet import virtual_views as V
 from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.geometry import camera_matrix
 from hloc_rendernet.render import render
+from hloc_rendernet.render_image_net import RenderImageNet
 from hloc_rendernet.rendernet import RenderNet, load_model, network_inputs, save_checkpoint
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 
@@ -218,7 +219,7 @@ def test_render_image_mode(env, tmp_path):
     with pytest.raises(ValueError, match="not a RenderImageNet"):
         B.main(None, feats, glob, env["ckpt"], tmp_path / "out", mode="render_image",
                dataset=env["dataset"], views=[view], conf={"validate": False})
-    net = B.RenderImageNet({"descriptor_dim": 64})
+    net = RenderImageNet({"descriptor_dim": 64})
     ckpt = save_checkpoint(tmp_path / "rin.pt", net, {"model": net.conf}, TEACHERS)
     _, _, geo = _build(env, tmp_path, mode="render_image", views=[view], ckpt=ckpt, conf={"validate": False})
     with h5py.File(feats, "r") as fd:

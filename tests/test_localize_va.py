@@ -10,10 +10,10 @@ from scipy.spatial.transform import Rotation
 
 from hloc_rendernet import build_virtual_db as B
 from hloc_rendernet import io, localize, match_features, pairs_from_overlaps, pairs_from_retrieval
-from hloc_rendernet.build_virtual_db import RenderImageNet
 from hloc_rendernet.datasets import synthetic
 from hloc_rendernet.geometry import pixel_rays, pose_error
 from hloc_rendernet.pose_refinement import PoseRefiner
+from hloc_rendernet.render_image_net import RenderImageNet
 from hloc_rendernet.rendernet import RenderNet, save_checkpoint
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 from bench import bench_va

@@ -237,7 +237,7 @@ def render_image_run(dataset, tmp_path_factory):
 
 
 def test_render_image_checkpoint_and_exact_resume(dataset, render_image_run, tmp_path):
-    from hloc_rendernet import build_virtual_db as B
+    from hloc_rendernet import render_image_net as RI
 
     out, full = render_image_run
     log = json.loads((out / "full" / "pretrain" / T.LOG).read_text())
@@ -246,8 +246,8 @@ def test_render_image_checkpoint_and_exact_resume(dataset, render_image_run, tmp
                <= set(e) for e in log["epochs"])
     ckpt = torch.load(full, weights_only=True)
     assert set(ckpt["teachers"]) == {"local", "global", "global_fitted_on"} and ckpt["step"] == 2
-    net, _ = B.load_render_image_net(full, {"local": "xfeat", "global": "gem"})
-    assert isinstance(net, B.RenderImageNet) and net.conf["channels"] == 8
+    net, _ = RI.load_render_image_net(full, {"local": "xfeat", "global": "gem"})
+    assert isinstance(net, RI.RenderImageNet) and net.conf["channels"] == 8
     # interrupted after one step and resumed: the uninterrupted run's parameters
     T.main(_ri_conf(dataset, max_steps=1), tmp_path / "part")
     resumed = T.main(_ri_conf(dataset), tmp_path / "part", resume=True)

@@ -62,10 +62,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hloc_rendernet import build_virtual_db as bvdb
 from hloc_rendernet import provenance
+from hloc_rendernet import virtual_sources
 from hloc_rendernet import virtual_views as vv
-from hloc_rendernet.build_virtual_db import SourceProvider, default_conf as build_conf
+from hloc_rendernet.build_virtual_db import default_conf as build_conf
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.extract_features import resize_image
 from hloc_rendernet.geometry import scale_camera
@@ -141,7 +141,7 @@ def resized_source(src: SourceView, width: int, height: int, teacher: XFeat, dev
 
 def local_descriptors(net, pred: dict, rendered: dict, keypoints: torch.Tensor, size) -> torch.Tensor:
     """RenderNet_L's descriptors at the projected keypoints, as the build computes them."""
-    fn = getattr(bvdb, "rendernet_local_descriptors", None)
+    fn = getattr(virtual_sources, "rendernet_local_descriptors", None)
     if fn is None:  # builds that sample RenderNet_L's map only
         return net.sampler(pred["dense_descriptors"], keypoints, size)[0]
     return fn(net, pred, rendered, keypoints, size, build_conf["local_descriptors"])
@@ -172,7 +172,7 @@ def pick_views(dataset, provider, rng, count: int, min_keypoints: int = 200) -> 
 def bench_speed(dataset, features: Path, gmodel: GlobalModel, net: RenderNet, sizes, threads, num_views: int,
                 reps: int, seed: int, device) -> list[dict]:
     conf = {**build_conf, "device": str(device)}
-    provider = SourceProvider(dataset, features, conf, device)
+    provider = virtual_sources.SourceProvider(dataset, features, conf, device)
     picked = pick_views(dataset, provider, np.random.default_rng(seed), num_views)
     teacher = XFeat({"dense": True, "max_keypoints": 4096}).eval().to(device)
     net = net.to(device).eval()

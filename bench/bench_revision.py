@@ -6,7 +6,7 @@ revises them. Measured here where the truth is known: the *targets* are held-out
 fine-tuning validation cutouts of :func:`hloc_rendernet.train._inloc_frames`: every ``val_frame_every``-th
 cutout of the fine-tuning list, so a fine-tuned checkpoint never trained on them as targets); the *sources*
 are other cutouts near each target, chosen as ``build_virtual_db`` chooses them
-(:class:`~hloc_rendernet.build_virtual_db.SourceProvider`, i.e. :func:`render.select_sources` re-ranked by
+(:class:`~hloc_rendernet.virtual_sources.SourceProvider`, i.e. :func:`render.select_sources` re-ranked by
 distance + angle, the target excluded); they are rendered into the target's exact pose (:func:`render.render`)
 with the checkpoint's render conf, and at the projected keypoints we compare with the teacher (t) on the REAL
 target image (XFeat's dense map of the cutout, made as SourceProvider makes a source's, sampled at the projected
@@ -17,7 +17,7 @@ keypoints with XFeat's sampler):
 - ``projected map F_p``: the rendered map F_p sampled at the keypoints with the same sampler (what RenderNet_L
   receives; an untrained residual RenderNet returns exactly this where F_p exists);
 - ``RenderNet_L (<label>)``: the checkpoint's dense map sampled at the keypoints, through
-  :class:`~hloc_rendernet.build_virtual_db.Describer` (build_virtual_db's own code path);
+  :class:`~hloc_rendernet.virtual_sources.Describer` (build_virtual_db's own code path);
 - ``teacher (real image)``: the teacher's map of the real cutout sampled at the keypoints (the reference: its
   distances are 0, its matching numbers are the ceiling).
 
@@ -35,7 +35,7 @@ whitened with the database's fitted model, whitened ones checked with ``match_gl
 descriptor of the real target in global-feats.h5, and R@1: the real target is the nearest of all real database
 descriptors; beside the fitted global model applied to the projected features (``global_descriptor: teacher``).
 Where a checkpoint's global space does not match the database's (``check_teachers``, ``global_target``,
-``match_global_space`` of build_virtual_db raise), only its local rows are reported, with the reason.
+``match_global_space`` of :mod:`~hloc_rendernet.compat` raise), only its local rows are reported, with the reason.
 
     python -m bench.bench_revision --dataset DIR --features DIR/feats.h5 --global_features DIR/global-feats.h5 \\
         --checkpoint pretrain/checkpoint_best.pt --checkpoint finetune/checkpoint_best.pt [--json out.json]
@@ -53,7 +53,7 @@ import numpy as np
 import torch
 
 from hloc_rendernet import build_virtual_db as B
-from hloc_rendernet import extract_global, logger
+from hloc_rendernet import compat, extract_global, logger
 from hloc_rendernet import match_features, provenance
 from hloc_rendernet import train as T
 from hloc_rendernet.io import list_h5_names, open_h5, require_file
@@ -62,6 +62,7 @@ from hloc_rendernet.rendernet import load_checkpoint, load_model
 from hloc_rendernet.teachers import get_model
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 from hloc_rendernet.teachers.xfeat import sample_dense_descriptors
+from hloc_rendernet.virtual_sources import LOCAL_DESCRIPTORS, Describer, SourceProvider
 
 PROJECTED = "projected (w/o local)"
 PROJECTED_MAP = "projected map F_p"
@@ -97,8 +98,8 @@ def split_conf(checkpoints: Sequence[dict], overrides: dict) -> dict:
     return out
 
 
-class HeldOutSources(B.SourceProvider):
-    """build_virtual_db's SourceProvider whose candidates leave out ``exclude`` (the target itself, or more)."""
+class HeldOutSources(SourceProvider):
+    """The SourceProvider of build_virtual_db whose candidates leave out ``exclude`` (the target itself, or more)."""
 
     exclude: frozenset = frozenset()
 
@@ -123,16 +124,16 @@ def load_rendernet(path: Path, features: Path, fref: dict, gmodel: Optional[Glob
     teachers = ckpt.get("teachers") if isinstance(ckpt.get("teachers"), dict) else {"local": ckpt.get("teachers")}
     local_only = {**ckpt, "teachers": {k: v for k, v in teachers.items() if k == "local"}}
     dummy = gmodel if gmodel is not None else GlobalModel({"name": "gem"})
-    B.check_teachers(local_only, Path(path), features, fref, dummy, gm_path, net.conf)  # local: must match
+    compat.check_teachers(local_only, Path(path), features, fref, dummy, gm_path, net.conf)  # local: must match
     target, why = None, None
     if gmodel is None:
         why = "no global features / fitted global model given"
     else:
         try:
-            B.check_teachers(ckpt, Path(path), features, fref, gmodel, gm_path, net.conf)
-            target = B.global_target(ckpt, net.conf, gmodel, None, path)
+            compat.check_teachers(ckpt, Path(path), features, fref, gmodel, gm_path, net.conf)
+            target = compat.global_target(ckpt, net.conf, gmodel, None, path)
             if target == "whitened":
-                B.match_global_space(net, ckpt, gmodel, gm_path, path)
+                compat.match_global_space(net, ckpt, gmodel, gm_path, path)
         except ValueError as e:
             target, why = None, str(e)
     return net.to(device).eval(), ckpt, target, why
@@ -213,7 +214,7 @@ def main(dataset_dir: Optional[Path], features: Path, checkpoints: Sequence[Path
         raise ValueError(f"sources must be 'all' or 'train', not {sources!r}")
     features = Path(features)
     require_file(features, "features file")
-    fref = B.reference_group(features, "features file", ("keypoints", "descriptors"))
+    fref = compat.reference_group(features, "features file", ("keypoints", "descriptors"))
     gmodel, gm_path, real_global = None, None, None
     if global_features is not None:
         global_features = Path(global_features)
@@ -230,7 +231,7 @@ def main(dataset_dir: Optional[Path], features: Path, checkpoints: Sequence[Path
         if why:
             logger.info("%s: global descriptors not compared: %s", label, why)
         nets.append({"label": label, "path": str(path), "ckpt": ckpt, "target": target, "global_skipped": why,
-                     "describer": B.Describer("rendernet", net, gmodel, target, conf, device),
+                     "describer": Describer("rendernet", net, gmodel, target, conf, device),
                      "render": {**((ckpt.get("conf") or {}).get("render") or {}), **conf["render"]}})
     if len({r["label"] for r in nets}) < len(nets):
         for r in nets:
@@ -273,11 +274,11 @@ def main(dataset_dir: Optional[Path], features: Path, checkpoints: Sequence[Path
             real_global = (db, np.stack([fd[n]["global_descriptor"][()].astype(np.float32) for n in db]))
 
     provider = HeldOutSources(dataset, features, conf, device)
-    teacher_global = B.Describer("projected", None, gmodel, None, {**conf, "global_descriptor": "teacher"}, device) \
+    teacher_global = Describer("projected", None, gmodel, None, {**conf, "global_descriptor": "teacher"}, device) \
         if gmodel is not None else None
     matcher = get_model(match_features.confs["NN-mutual"]["model"]["name"])(
         match_features.confs["NN-mutual"]["model"]).eval()
-    store = lambda d: B.cast_like(d.astype(np.float32), fref["dtypes"], "descriptors").astype(np.float32)  # noqa: E731
+    store = lambda d: compat.cast_like(d.astype(np.float32), fref["dtypes"], "descriptors").astype(np.float32)  # noqa: E731
     methods = [TEACHER] + [m for rc in range(len(render_confs)) for m in
                            ((PROJECTED, PROJECTED_MAP) if len(render_confs) == 1 else
                             (f"{PROJECTED} [render {rc}]", f"{PROJECTED_MAP} [render {rc}]"))] + \
@@ -420,7 +421,7 @@ if __name__ == "__main__":
     parser.add_argument("--sources", default="all", choices=["all", "train"])
     parser.add_argument("--num_sources", type=int, default=B.default_conf["num_sources"])
     parser.add_argument("--max_distance", type=float, default=B.default_conf["max_distance"])
-    parser.add_argument("--local_descriptors", default=B.default_conf["local_descriptors"], choices=B.LOCAL_DESCRIPTORS,
+    parser.add_argument("--local_descriptors", default=B.default_conf["local_descriptors"], choices=LOCAL_DESCRIPTORS,
                         help="RenderNet_L's descriptors at the projected keypoints (build_virtual_db's conf)")
     parser.add_argument("--px", type=float, default=4.0, help="a match is correct within this many pixels")
     parser.add_argument("--seed", type=int, default=0)

@@ -5,9 +5,9 @@
         [--mode rendernet|projected|render_image] [--poses FILE] [--overwrite]
 
 For every valid virtual view (:func:`virtual_views.sample_poses` + :func:`virtual_views.filter_valid`, or
-the views of a poses file): choose nearby real database views as sources (:func:`render.select_sources`,
-re-ranked by centre distance + ``angle_weight * (1 - cos)`` of the optical axes), render I_p, F_p and the
-projected keypoints (:func:`render.render`), run RenderNet_G / RenderNet_L, and write
+the views of a poses file): choose nearby real database views as sources (:mod:`virtual_sources`:
+:func:`render.select_sources`, re-ranked by centre distance + ``angle_weight * (1 - cos)`` of the optical axes),
+render I_p, F_p and the projected keypoints (:func:`render.render`), run RenderNet_G / RenderNet_L, and write
 
 - ``features.h5`` (the real database's file, in place): group ``virtual/...`` with ``keypoints`` (the
   projected keypoints, hloc's pixel convention), ``descriptors`` (D, N) (RenderNet_L's dense map sampled at
@@ -18,16 +18,10 @@ projected keypoints (:func:`render.render`), run RenderNet_G / RenderNet_L, and 
   ``rendernet_mode``, ``local_teacher``, ``global_teacher``, ``checkpoint``, ``global_source``.
 - ``global-feats.h5`` (in place): ``virtual/...`` with ``global_descriptor`` (D,) in the real groups' dtype.
   **Global space.** The descriptor must live where the real ones live (the fitted global model's PCA-whitened,
-  L2-normalised space), so: when the checkpoint's global target is the *raw* teacher output (the aggregate
-  before whitening; ``global_target: raw`` in the checkpoint's ``conf`` or ``extra``, or inferred when
-  RenderNet_G's dimension is the raw one), RenderNet_G's output goes through the real database's fitted
-  :class:`GlobalModel` (``transform``: the same mean, projection and L2); when it is the whitened output
-  (``global_target: whitened``, or inferred from the dimension: the default, since the global teacher's output
-  is whitened) it is written as it is, after checking that the checkpoint was trained against the same
-  fitted model (its teachers' ``global_fitted_on`` tag against the model's ``fitted_on``; a GeM-shaped FC is
-  swapped for the database's whitening, anything else raises, see :func:`match_global_space`). The fitted model
-  is the ``<global-feats stem>-model.npz`` that ``extract_global`` saves beside the file (``global_model`` to
-  override).
+  L2-normalised space): RenderNet_G's raw output goes through the real database's fitted :class:`GlobalModel`,
+  its whitened output must come from a checkpoint trained against the same fitted model (:mod:`compat`). The
+  fitted model is the ``<global-feats stem>-model.npz`` that ``extract_global`` saves beside the file
+  (``global_model`` to override).
 - ``OUT/virtual-geometry.h5``: per virtual name, ``points3d`` (N, 3) float32 world point of each keypoint,
   ``camera`` (params, float64; attrs ``model``, ``width``, ``height``), ``cam_from_world`` (4, 4) float64,
   ``sources`` (names of the source views, utf-8 strings), ``source_index`` (N,) int32 index into
@@ -53,19 +47,12 @@ Modes (the ablations)
         (the 3D of the keypoints must stay known), the global descriptor is the fitted global model on the
         teacher's output (sparse descriptors for VLAD, the dense map for GeM).
 
-Sources
-    A source view is a database view of the virtual view's floor: image, world XYZ (the dataset's), the
-    keypoints, scores and descriptors of its group in features.h5 (so the projected descriptors are the real
-    database's own) and the teacher's dense map: the group's ``dense_descriptors`` when it has one (the
-    ``xfeat-dense`` conf), else XFeat run on the image (resized to ``source_resize_max`` as extract_features
-    does). SourceViews are kept in a small LRU cache (``source_cache``), views being ordered by scan.
+Sources and descriptors: :mod:`virtual_sources` (shared with :mod:`pose_refinement`).
 
 Teacher check
-    The local teacher of features.h5 is the root attribute ``local_teacher`` when a writer set one, else the
-    one implied by the real groups' descriptor dimension (64: xfeat, 256: superpoint); the global teacher is
-    the fitted global model's kind. A checkpoint whose ``teachers`` (``{"local": ..., "global": ...}``) or whose
-    descriptor / global dimensions disagree raises ValueError naming the checkpoint and the file. Existing
-    virtual groups written with another mode or teacher are an error too (use another file or ``overwrite``).
+    A checkpoint whose teachers or dimensions disagree with the database's files raises ValueError naming the
+    checkpoint and the file (:func:`compat.check_teachers`). Existing virtual groups written with another mode
+    or teacher are an error too (use another file or ``overwrite``).
 
 Streaming and resuming
     One view at a time (select, render, describe, write, release); only the SourceView cache is kept. A view
@@ -79,7 +66,6 @@ network size), as training does.
 from __future__ import annotations
 
 import argparse
-import collections
 import contextlib
 import json
 import os
@@ -90,21 +76,21 @@ from typing import Optional
 import h5py
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from . import logger, provenance
 from . import virtual_views as vv
+from .compat import cast_like, check_teachers, global_target, local_teacher_of, match_global_space, reference_group
 from .conf import merge_conf
-from .extract_features import load_image, read_image
+from .datasets.inloc import InLocDataset
 from .extract_global import model_path_of
-from .geometry import view_distance
 from .io import FormatError, atomic_h5, list_h5_names, open_h5, require_file, write_group
-from .render import SourceView, render, select_sources
+from .render import render
 from .render_image_net import load_render_image_net
-from .rendernet import KEYPOINT_FORMS, keypoint_descriptors, load_checkpoint, load_model, network_inputs
+from .rendernet import load_checkpoint, load_model
 from .teachers.global_descriptors import GlobalModel
-from .teachers.xfeat import XFeat, sample_dense_descriptors
+from .virtual_sources import Describer, SourceProvider
+from .virtual_sources import default_conf as source_conf
 
 MODES = ("rendernet", "projected", "render_image")
 GEOMETRY_FILE = "virtual-geometry.h5"
@@ -115,19 +101,11 @@ REPORT_FILE = "virtual-db-report.json"
 # the virtual-views conf, "views": {name: {"pose", "valid", "free", "reason"}}}.
 VALIDITY_FILE = "virtual-validity.json"
 VALIDITY_STEP = "virtual_view_validity"
-LOCAL_TEACHER_DIMS = {"xfeat": 64, "superpoint": 256, "superpoint_inloc": 256, "superpoint_aachen": 256,
-                      "superpoint_max": 256}
-DIM_TO_LOCAL_TEACHER = {64: "xfeat", 256: "superpoint"}
 
 default_conf = {
     "mode": "rendernet",
-    "num_sources": 4,           # k nearby real views per virtual view
-    "max_distance": 10.0,       # m: sources farther from the virtual centre do not qualify
-    "min_cos": 0.5,             # cosine between optical axes a source needs
-    "angle_weight": 2.0,        # ranking of the qualifying sources: distance + angle_weight * (1 - cos)
+    **source_conf,              # the sources and RenderNet_L's descriptors (virtual_sources.default_conf)
     "min_keypoints": 1,         # views with fewer projected keypoints are skipped (logged)
-    "source_cache": 16,         # SourceViews kept in memory
-    "source_resize_max": 1024,  # XFeat's input size for a source's dense map when features.h5 has none
     # rendernet and projected modes, global descriptor: 'rendernet_g' (RenderNet_G, the paper) or 'teacher' (the
     # fitted global model on the view's local features: VLAD of its keypoint descriptors, GeM of its map; the
     # revised ones of RenderNet_L in rendernet mode, the projected ones in projected mode, which then needs no
@@ -138,36 +116,8 @@ default_conf = {
     "render": {},               # render conf, over the checkpoint's conf['render'] (if any)
     "teacher": {"name": "xfeat", "max_keypoints": 4096, "detection_threshold": 0.05},  # render_image mode
     "device": None,             # None: cuda where available
-    # rendernet mode, local descriptors: 'keypoint_residual' = normalize(projected + s(L) - s(F_p)), s the
-    # teacher's sampler: RenderNet_L's change of the map at the keypoint, applied to the source's own
-    # descriptor (an untrained residual RenderNet returns the projected descriptors exactly);
-    # 'keypoint_correction' = the same with L taken only where F_p exists (m L + (1 - m) F_p, m the feature
-    # mask): s reads a 4 x 4 cell support, so at keypoints near holes s(L) - s(F_p) would carry the head's
-    # synthesised cells into the source's descriptor; 'dense' = s(L), RenderNet_L's map alone (blurs the
-    # sources' descriptors into cells: fewer correct matches untrained).
-    "local_descriptors": "keypoint_correction",
 }
-LOCAL_DESCRIPTORS = KEYPOINT_FORMS + ("dense",)
 GLOBAL_DESCRIPTORS = ("rendernet_g", "teacher")
-
-
-def rendernet_local_descriptors(net, pred: dict, rendered: dict, keypoints: torch.Tensor, size,
-                                how: str = "keypoint_correction") -> torch.Tensor:
-    """RenderNet_L's descriptors (n, M) of the projected keypoints (1, M, 2) of a render; see ``local_descriptors``."""
-    if how not in LOCAL_DESCRIPTORS:
-        raise ValueError(f"local_descriptors must be one of {LOCAL_DESCRIPTORS}, not {how!r}")
-    dense = pred["dense_descriptors"]
-    if how == "dense":
-        return net.sampler(dense, keypoints, size)[0]
-    device = dense.device
-    return keypoint_descriptors(dense, rendered["features"][None].float().to(device),
-                                rendered["feature_mask"][None, None].float().to(device),
-                                rendered["descriptors"][None].float().to(device), keypoints.to(device), size,
-                                how, net.sampler)[0]
-
-
-# ---------------------------------------------------------------------------------------------
-# Inputs, checks
 
 
 def _pose_key(view: dict) -> str:
@@ -204,262 +154,6 @@ def _validated(views: list[dict], dataset, vconf: dict, path: Path, build: dict)
         tmp.write_text(json.dumps({"hloc_rendernet": VALIDITY_STEP, "key": key, "views": entries}, default=float))
         os.replace(tmp, path)
     return kept, report
-
-
-def reference_group(path: Path, what: str, keys) -> dict:
-    """Dtypes, shapes and attrs of the first real (non-virtual) group of an hloc file that has ``keys``."""
-    with open_h5(path, what=what) as fd:
-        ref = None
-        for name in fd:
-            if name == "virtual" or name.startswith("__"):
-                continue
-            grp = fd[name]
-
-            def first(g, prefix):  # nested names (database/cutouts/...): descend to a group with datasets
-                if all(k in g and isinstance(g[k], h5py.Dataset) for k in keys):
-                    return prefix, g
-                for k in g:
-                    if isinstance(g[k], h5py.Group):
-                        found = first(g[k], f"{prefix}/{k}")
-                        if found:
-                            return found
-                return None
-
-            ref = first(grp, name) if isinstance(grp, h5py.Group) else None
-            if ref:
-                break
-        if not ref:
-            raise FormatError(f"{what} {path} has no real (non-virtual) group with {list(keys)}: build the real "
-                              "database's file first")
-        name, grp = ref
-        info = {"name": name, "dtypes": {k: grp[k].dtype for k in grp if isinstance(grp[k], h5py.Dataset)},
-                "shapes": {k: grp[k].shape for k in grp if isinstance(grp[k], h5py.Dataset)},
-                "uncertainty": grp["keypoints"].attrs.get("uncertainty") if "keypoints" in grp else None,
-                "root_attrs": dict(fd.attrs)}
-    return info
-
-
-def local_teacher_of(features_ref: dict) -> tuple[Optional[str], int]:
-    """(the local teacher name of features.h5 or None when unknown, its descriptor dimension)."""
-    dim = int(features_ref["shapes"]["descriptors"][0])
-    name = features_ref["root_attrs"].get("local_teacher")
-    name = name.decode() if isinstance(name, bytes) else name
-    return (str(name) if name is not None else DIM_TO_LOCAL_TEACHER.get(dim)), dim
-
-
-def check_teachers(ckpt: dict, ckpt_path: Path, features: Path, features_ref: dict, global_model: GlobalModel,
-                   global_model_path: Path, model_conf: Optional[dict], check_global: bool = True):
-    """Raise ValueError where the checkpoint's teachers or dimensions disagree with the database's files
-    (the global teacher only with ``check_global``: where RenderNet_G's output is used)."""
-    teachers = ckpt.get("teachers") or {}
-    teachers = teachers if isinstance(teachers, dict) else {"local": teachers}
-    file_teacher, dim = local_teacher_of(features_ref)
-    ck_local = teachers.get("local")
-    if ck_local is not None:
-        ck_dim = LOCAL_TEACHER_DIMS.get(str(ck_local))
-        stamped = features_ref["root_attrs"].get("local_teacher")
-        if (stamped is not None and str(ck_local) != file_teacher) or (ck_dim is not None and ck_dim != dim):
-            raise ValueError(
-                f"Teacher mismatch: checkpoint {ckpt_path} was trained with local teacher {ck_local!r}"
-                f"{f' ({ck_dim}-d)' if ck_dim else ''}, but features file {features} holds "
-                f"{file_teacher or 'unknown'} descriptors ({dim}-d, group {features_ref['name']!r}): "
-                "its virtual descriptors would not match the real ones")
-    if model_conf is not None and int(model_conf.get("descriptor_dim", dim)) != dim:
-        raise ValueError(f"Teacher mismatch: checkpoint {ckpt_path} outputs {model_conf['descriptor_dim']}-d local "
-                         f"descriptors, features file {features} holds {dim}-d ones (group {features_ref['name']!r})")
-    ck_global = teachers.get("global")
-    if check_global and ck_global is not None and str(ck_global) != global_model.kind:
-        raise ValueError(f"Teacher mismatch: checkpoint {ckpt_path} was trained with global teacher {ck_global!r}, "
-                         f"but the global features were made by a {global_model.kind!r} model ({global_model_path})")
-
-
-def match_global_space(net, ckpt: dict, global_model: GlobalModel, global_model_path: Path, path):
-    """Make RenderNet_G's whitened output live in the database's space, or raise.
-
-    A checkpoint whose teachers say ``global_fitted_on`` (the tag of the global model it was trained against)
-    other than the database model's ``fitted_on`` was trained in another PCA space. With a GeM-shaped head (FC
-    k -> m fed by the pooled k-d feature, k = the whitening's input) the FC is swapped for the database's
-    whitening (as fine-tuning does); otherwise ValueError (fine-tune against the database's global model).
-    """
-    teachers = ckpt.get("teachers") if isinstance(ckpt.get("teachers"), dict) else {}
-    trained_on, db_on = teachers.get("global_fitted_on"), global_model.fitted_on
-    if not trained_on or not db_on or str(trained_on) == str(db_on):
-        return
-    conf = net.conf
-    if conf.get("global_head_dim") == global_model.projection.shape[1] and not conf.get("residual_global"):
-        from .rendernet import whitening_head
-        w, b = whitening_head(global_model)
-        with torch.no_grad():
-            net.fc.weight.copy_(w.to(net.fc.weight))
-            net.fc.bias.copy_(b.to(net.fc.bias))
-        logger.info("RenderNet_G of %s was trained against the global model %r; its FC is replaced by the "
-                    "whitening of the database's model %s (%r).", path, trained_on, global_model_path, db_on)
-        return
-    raise ValueError(f"Global space mismatch: checkpoint {path} was trained against a global model fitted on "
-                     f"{trained_on!r}, the database's global model {global_model_path} was fitted on {db_on!r}: its "
-                     "global descriptors would not be comparable; fine-tune it with the database's global model "
-                     "(train's finetune.global_model_path)")
-
-
-def global_target(ckpt: dict, model_conf: dict, global_model: GlobalModel, forced: Optional[str], path) -> str:
-    """'raw' or 'whitened': what RenderNet_G was trained to output (see the module docstring)."""
-    m = int(model_conf["global_dim"])
-    raw_dim = int(np.asarray(global_model.mean).shape[-1])
-    stated = forced or (ckpt.get("conf") or {}).get("global_target") or (ckpt.get("extra") or {}).get("global_target")
-    if stated is not None:
-        if stated not in ("raw", "whitened"):
-            raise ValueError(f"{path}: global_target must be 'raw' or 'whitened', got {stated!r}")
-        need = raw_dim if stated == "raw" else global_model.dim
-        if m != need:
-            raise ValueError(f"Teacher mismatch: checkpoint {path} outputs {m}-d global descriptors as its {stated} "
-                             f"target, the fitted global model's {stated} descriptors are {need}-d")
-        return stated
-    if m == global_model.dim:
-        return "whitened"
-    if m == raw_dim:
-        return "raw"
-    raise ValueError(f"Teacher mismatch: checkpoint {path} outputs {m}-d global descriptors; the fitted global "
-                     f"model gives {global_model.dim}-d (whitened) or {raw_dim}-d (raw) ones")
-
-
-# ---------------------------------------------------------------------------------------------
-# Sources
-
-
-class SourceProvider:
-    """SourceViews of database names (LRU-cached) and the candidate poses of each floor."""
-
-    def __init__(self, dataset, features: Path, conf: dict, device):
-        self.dataset, self.features, self.conf, self.device = dataset, Path(features), conf, device
-        self.cache: collections.OrderedDict[str, SourceView] = collections.OrderedDict()
-        self._floors: dict = {}
-        self._xfeat = None
-
-    def candidates(self, floor) -> tuple[list[str], np.ndarray]:
-        """(database names, cam_from_world (M, 4, 4)) of a floor (all floors when None)."""
-        if floor not in self._floors:
-            names = vv.posed_names(self.dataset, [floor] if floor is not None else None)
-            with open_h5(self.features, what="features file") as fd:
-                names = [n for n in names if n in fd]
-            poses = np.stack([np.asarray(self.dataset.cutout_pose(n)[1], np.float64) for n in names]) \
-                if names else np.zeros((0, 4, 4))
-            self._floors[floor] = (names, poses)
-        return self._floors[floor]
-
-    def choose(self, view: dict) -> list[str]:
-        """Names of the sources of a view: those qualifying for select_sources, best by :func:`view_distance`."""
-        names, poses = self.candidates(view.get("floor"))
-        T = np.asarray(view["cam_from_world"], np.float64)
-        c = self.conf
-        idx = select_sources(T, poses, k=len(poses), max_distance=c["max_distance"], min_cos=c["min_cos"],
-                             target_name=f"virtual view {view['name']}")
-        R, t = poses[idx, :3, :3], poses[idx, :3, 3]
-        centers = -np.einsum("nji,nj->ni", R, t)
-        c_t = -T[:3, :3].T @ T[:3, 3]
-        score = view_distance(centers, R[:, 2, :], c_t, T[2, :3], c["angle_weight"])
-        return [names[i] for i in idx[np.argsort(score, kind="stable")][: int(c["num_sources"])]]
-
-    def teacher(self):
-        if self._xfeat is None:
-            self._xfeat = XFeat({"dense": True, "max_keypoints": 1}).eval().to(self.device)
-        return self._xfeat
-
-    def get(self, name: str) -> SourceView:
-        if name in self.cache:
-            self.cache.move_to_end(name)
-            return self.cache[name]
-        with open_h5(self.features, what="features file") as fd:
-            grp = fd[name]
-            feats = {k: grp[k][()] for k in ("keypoints", "scores", "descriptors", "dense_descriptors") if k in grp}
-            size = tuple(int(s) for s in grp["image_size"][()]) if "image_size" in grp else None
-        view = self.dataset.database_view(name)
-        image = read_image(view.image_path)
-        feats = {k: v.astype(np.float32) for k, v in feats.items()}
-        # from_arrays drops score-0 keypoints (batch padding): keep them, so that indices stay the group's
-        feats["scores"] = np.maximum(feats["scores"], np.float32(1e-12))
-        if "dense_descriptors" not in feats:
-            data = load_image(view.image_path, {"resize_max": self.conf["source_resize_max"]})
-            with torch.no_grad():
-                feats["dense_descriptors"] = self.teacher().dense_forward(
-                    torch.from_numpy(data["image"])[None].to(self.device))[0][0]
-        src = SourceView.from_arrays(image, view.world_xyz(), view.camera, view.cam_from_world, feats,
-                                     features_image_size=size, name=name, device=self.device)
-        self.cache[name] = src
-        while len(self.cache) > int(self.conf["source_cache"]):
-            self.cache.popitem(last=False)
-        return src
-
-
-# ---------------------------------------------------------------------------------------------
-# Describing one view
-
-
-def cast_like(x: np.ndarray, ref_dtypes: dict, key: str) -> np.ndarray:
-    """x in the dtype the real groups store ``key`` in (``reference_group(...)["dtypes"]``), as written to the file."""
-    dtype = ref_dtypes.get(key)
-    return np.ascontiguousarray(x.astype(dtype) if dtype is not None else x)
-
-
-class Describer:
-    """The per-mode descriptor computation of one rendered view."""
-
-    def __init__(self, mode: str, net, global_model: GlobalModel, target: Optional[str], conf: dict, device):
-        self.mode, self.net, self.global_model, self.target, self.conf = mode, net, global_model, target, conf
-        self.device = device
-        self.teacher = None
-        if mode == "render_image":
-            tconf = dict(conf["teacher"])
-            tconf.pop("name", None)
-            self.teacher = XFeat({**tconf, "dense": True}).eval().to(device)
-
-    def _global_from_net(self, g: torch.Tensor) -> np.ndarray:
-        g = g.detach().double().cpu().numpy()
-        if self.target == "raw":
-            return self.global_model.transform(g)[0]
-        return (g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12))[0].astype(np.float32)
-
-    @torch.no_grad()
-    def __call__(self, rendered: dict, camera: dict) -> tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
-        """(local descriptors (n, M) float32, global descriptor (D,) float32, dense map (n, h, w) or None)."""
-        inp = network_inputs([rendered], (camera["width"], camera["height"]))
-        size = inp.pop("size")
-        kp = rendered["keypoints"][None].float()
-        gm = self.global_model
-        if self.mode == "rendernet":
-            pred = self.net(inp)
-            dense = pred["dense_descriptors"]
-            desc = rendernet_local_descriptors(self.net, pred, rendered, kp, size, self.conf["local_descriptors"])
-            if self.conf["global_descriptor"] == "teacher":
-                raw = gm.aggregate(desc.cpu().numpy() if gm.kind == "vlad" else dense[0].cpu().numpy())
-                glob = gm.transform(raw[None])[0]
-            else:
-                glob = self._global_from_net(pred["global_descriptor"])
-            return desc.cpu().numpy(), glob, dense[0].cpu().numpy()
-        if self.mode == "projected":
-            desc = rendered["descriptors"].float()
-            if self.conf["global_descriptor"] == "teacher":
-                if gm.kind == "vlad":
-                    raw = gm.aggregate(desc.cpu().numpy())
-                else:
-                    f = rendered["features"][:, rendered["feature_mask"]].float()
-                    raw = gm.aggregate(f[:, None].cpu().numpy())
-                glob = gm.transform(raw[None])[0]
-            else:
-                glob = self._global_from_net(self.net(inp)["global_descriptor"])
-            return desc.cpu().numpy(), glob, rendered["features"].cpu().numpy()
-        # render_image: the teacher on the synthesised image
-        image = self.net(inp)["image"]
-        W, H = size
-        if tuple(image.shape[-2:]) != (H, W):
-            image = F.interpolate(image, (H, W), mode="bilinear", align_corners=False)
-        pred = self.teacher({"image": image})
-        dense = pred["dense_descriptors"]
-        desc = sample_dense_descriptors(dense, kp, size)[0]
-        if gm.kind == "vlad":
-            raw = gm.aggregate(pred["descriptors"][0][:, pred["scores"][0] > 0].cpu().numpy())
-        else:
-            raw = gm.aggregate(dense[0].cpu().numpy())
-        return desc.cpu().numpy(), gm.transform(raw[None])[0], dense[0].cpu().numpy()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -613,7 +307,6 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     if dataset is None:
         if dataset_dir is None:
             raise ValueError("Give dataset_dir or dataset")
-        from .datasets.inloc import InLocDataset
         dataset = InLocDataset(dataset_dir, cache_dir=outputs)
 
     # The views, done ones first skipped (cheap), then validated.

@@ -46,6 +46,7 @@ from .io import list_h5_names, open_h5, parse_retrieval, read_matches, read_pose
 from .localize import VIRTUAL_PREFIX, Database3D, ransac_max_error
 from .render import render
 from .teachers.global_descriptors import fit_pca_whitening
+from .virtual_sources import SourceProvider
 
 default_conf = {
     "num_queries": 4,
@@ -289,8 +290,7 @@ def main(dataset_dir: Path | None, vdb: Path, output: Path, queries: list[str] |
     scores = retrieval_scores(global_features, chosen, db_names, conf["whiten_reg"])
     column = {n: j for j, n in enumerate(db_names)}
 
-    provider = build_virtual_db.SourceProvider(dataset, features, build_virtual_db.default_conf,
-                                               torch.device(conf["device"]))
+    provider = SourceProvider(dataset, features, build_virtual_db.default_conf, torch.device(conf["device"]))
     # I_p as the views were built (their report records the render conf; older reports do not: the defaults)
     report = vdb / build_virtual_db.REPORT_FILE
     built = (json.loads(report.read_text()).get("render") or {}) if report.is_file() else {}

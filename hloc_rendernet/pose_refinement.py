@@ -4,10 +4,10 @@ For a query localized at a coarse cam_from_world T0:
 
 1. render a virtual view at T0 with the query's camera scaled to ``render_max_size`` (long side; by default the
    database views' size): the sources
-   are the real database views nearest to T0 (``SourceProvider.choose`` of :mod:`build_virtual_db`: camera
-   centre within ``max_distance``, optical axes with cosine >= ``min_cos``, ranked by distance +
-   ``angle_weight`` (1 - cos), ``num_sources`` of them), on the floor of the retrieved view that gave the most
-   inliers;
+   are the real database views nearest to T0 (``SourceProvider.choose`` of :mod:`virtual_sources`, as
+   :mod:`build_virtual_db` chooses them: camera centre within ``max_distance``, optical axes with cosine >=
+   ``min_cos``, ranked by distance + ``angle_weight`` (1 - cos), ``num_sources`` of them; these keys and their
+   defaults are the builder's), on the floor of the retrieved view that gave the most inliers;
 2. describe its projected keypoints with RenderNet_L (``describe: rendernet``; ``projected`` keeps the sources'
    descriptors, for the ablation), exactly as :mod:`build_virtual_db` does;
 3. match the query's local features against them with the pipeline's matcher (``matcher``: a
@@ -37,13 +37,13 @@ from typing import Optional
 import numpy as np
 import torch
 
-from .build_virtual_db import SourceProvider, rendernet_local_descriptors
-from .build_virtual_db import default_conf as build_conf
 from .conf import merge_conf
 from .geometry import reprojection_inliers, scale_camera
 from .render import render
 from .rendernet import load_model, network_inputs
 from .teachers import get_model
+from .virtual_sources import SourceProvider, rendernet_local_descriptors
+from .virtual_sources import default_conf as source_conf
 
 default_conf = {
     "rounds": 1,
@@ -54,13 +54,7 @@ default_conf = {
                                 # larger view only magnifies them, and RenderNet_L's cost grows with its area)
     "matcher": "NN-mutual",     # a match_features conf
     "min_keypoints": 20,        # fewer projected keypoints: the round is skipped (logged)
-    "num_sources": 4,
-    "max_distance": 10.0,
-    "min_cos": 0.5,
-    "angle_weight": 2.0,
-    "source_cache": 16,
-    "source_resize_max": build_conf["source_resize_max"],
-    "local_descriptors": build_conf["local_descriptors"],  # see build_virtual_db
+    **source_conf,              # the sources and RenderNet_L's descriptors, as build_virtual_db's
     "render": {},               # render conf over the checkpoint's
     "device": None,
 }

@@ -56,7 +56,7 @@ def test_untrained_residual_rendernet_equals_projected(env):
         d = k["descriptors"]
         ok = _full_support(k["keypoints"], k["feature_mask"], k["size"])
         full.append(ok.sum())
-        # (b) RenderNet_L through build_virtual_db's Describer (local_descriptors 'keypoint_residual': the
+        # (b) RenderNet_L through virtual_sources' Describer (local_descriptors 'keypoint_residual': the
         # projected descriptor plus the network's change of F_p at the keypoint) == the projected descriptors,
         # exactly, wherever the sampler reads only cells where something projects
         np.testing.assert_allclose(d["untrained"][:, ok], d[R.PROJECTED][:, ok], atol=1e-5)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from hloc_rendernet import build_virtual_db as B
-from hloc_rendernet import extract_features, extract_global, io, match_features
+from hloc_rendernet import extract_features, extract_global, io, match_features, virtual_sources
 from hloc_rendernet import virtual_views as V
 from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.geometry import camera_matrix
@@ -188,7 +188,7 @@ def test_a_rebuild_reads_the_validity_of_the_views_it_rejected(env, built, monke
 def test_projected_mode_descriptors_are_the_rendered_ones(env, tmp_path):
     view = env["views"][1]
     feats, glob, geo = _build(env, tmp_path, mode="projected", views=[view], conf={"validate": False})
-    provider = B.SourceProvider(env["dataset"], feats, B.default_conf, torch.device("cpu"))
+    provider = virtual_sources.SourceProvider(env["dataset"], feats, B.default_conf, torch.device("cpu"))
     names = provider.choose(view)
     with h5py.File(geo, "r") as fd:
         assert list(fd[view["name"]]["sources"].asstr()[()]) == names
@@ -236,7 +236,7 @@ def test_raw_global_target_is_whitened_like_the_real_ones(env, tmp_path):
         d = fd[view["name"]]["global_descriptor"][()]
         assert d.shape == fd[env["db"][0]]["global_descriptor"].shape == (gm.dim,)
     # it is the database's whitening applied to RenderNet_G's raw output
-    provider = B.SourceProvider(env["dataset"], feats, B.default_conf, torch.device("cpu"))
+    provider = virtual_sources.SourceProvider(env["dataset"], feats, B.default_conf, torch.device("cpu"))
     out = render(view["camera"], view["cam_from_world"], [provider.get(n) for n in provider.choose(view)])
     inp = network_inputs([out], (view["camera"]["width"], view["camera"]["height"]))
     inp.pop("size")

@@ -37,10 +37,12 @@ import pycolmap
 from tqdm import tqdm
 
 from . import db_points, logger, provenance
-from .datasets.inloc import view_floor
+from .datasets.inloc import InLocDataset, view_floor
 from .db_points import interpolate_xyz
 from .geometry import reprojection_inliers, rotmat_to_qvec
 from .io import VIRTUAL_PREFIX, FormatError, find_pair, open_h5, parse_retrieval, require_file, write_poses
+from .match_features import made_from
+from .pose_refinement import PoseRefiner
 
 confs = {
     "inloc": {
@@ -305,7 +307,6 @@ def record(dataset_dir, retrieval: Path, features: Path, matches: Path, conf: di
 
 def check_inputs(retrieval: Path, features: Path, matches: Path):
     """The matches were made from these features (their provenance records), else ProvenanceError naming both."""
-    from .match_features import made_from
     rec = provenance.read_record(matches)
     if rec is None or rec.get("step") != "match_features":
         return  # a matches file of hloc's without our sidecar, or made by hand: nothing to check against
@@ -345,7 +346,6 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
         logger.info("Reusing %s and its logs (same conf and inputs; pass overwrite to localize again).", results)
         return Path(results)
     if dataset is None:
-        from .datasets.inloc import InLocDataset
         dataset = InLocDataset(dataset_dir)
     poses, logs = {}, {"features": str(features), "matches": str(matches), "retrieval": str(retrieval),
                        "virtual_geometry": str(virtual_geometry) if virtual_geometry else None,
@@ -400,11 +400,9 @@ if __name__ == "__main__":
                         help="write the top retrieved view's pose for failed queries (complete submissions)")
     parser.add_argument("--overwrite", action="store_true", help="replace results of ours made otherwise")
     args = parser.parse_args()
-    from .datasets.inloc import InLocDataset
     dataset = InLocDataset(args.dataset_dir, cache_dir=args.results.parent)  # cutout poses cached beside the results
     refiner = None
     if args.refine_checkpoint is not None:
-        from .pose_refinement import PoseRefiner
         refiner = PoseRefiner(dataset, args.features, args.refine_checkpoint)
     main(args.dataset_dir, args.retrieval, args.features, args.matches, args.results, args.skip_matches,
          conf={"fallback_to_retrieved": args.fallback_to_retrieved, "hypotheses": args.hypotheses}, dataset=dataset,

@@ -39,6 +39,7 @@ import torch
 
 from .conf import merge_conf
 from .geometry import reprojection_inliers, scale_camera
+from .match_features import confs as match_confs
 from .render import render
 from .rendernet import load_model, network_inputs
 from .teachers import get_model
@@ -70,7 +71,6 @@ class PoseRefiner:
     """
 
     def __init__(self, dataset, features: Path, checkpoint: Optional[Path], conf: Optional[dict] = None):
-        from .match_features import confs as match_confs
         conf = merge_conf(default_conf, conf, "pose refinement")
         if conf["accept"] not in ACCEPT_RULES:
             raise ValueError(f"pose refinement: accept must be one of {ACCEPT_RULES}, not {conf['accept']!r}")

@@ -31,7 +31,7 @@ where ``local`` at keypoints falls below it. ``confs/train_cpu.yaml`` (the pipel
 contrastive keypoint loss; :data:`default_conf` (the training conf's ``loss`` section) and
 ``confs/train_paper.yaml`` keep the paper's cell loss.
 
-RenderImageNet (``model: {architecture: render_image}``, :class:`~hloc_rendernet.build_virtual_db.RenderImageNet`)
+RenderImageNet (``model: {architecture: render_image}``, :class:`~hloc_rendernet.render_image_net.RenderImageNet`)
 synthesises the image, on which the local teacher then runs; its loss (:func:`render_image_loss`) is
 
     loss = image_weight   * mean_{b,c,pixels} | S - I |

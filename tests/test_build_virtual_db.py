@@ -9,12 +9,13 @@ import pytest
 import torch
 
 from hloc_rendernet import build_virtual_db as B
-from hloc_rendernet import extract_features, extract_global, io, match_features
+from hloc_rendernet import extract_features, extract_global, io, match_features, virtual_sources
 from hloc_rendernet import virtual_views as V
 from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.geometry import camera_matrix
 from hloc_rendernet.render import render
-from hloc_rendernet.rendernet import RenderNet, load_model, save_checkpoint
+from hloc_rendernet.render_image_net import RenderImageNet
+from hloc_rendernet.rendernet import RenderNet, load_model, network_inputs, save_checkpoint
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 
 from conftest import TruePoses
@@ -187,7 +188,7 @@ def test_a_rebuild_reads_the_validity_of_the_views_it_rejected(env, built, monke
 def test_projected_mode_descriptors_are_the_rendered_ones(env, tmp_path):
     view = env["views"][1]
     feats, glob, geo = _build(env, tmp_path, mode="projected", views=[view], conf={"validate": False})
-    provider = B.SourceProvider(env["dataset"], feats, B.default_conf, torch.device("cpu"))
+    provider = virtual_sources.SourceProvider(env["dataset"], feats, B.default_conf, torch.device("cpu"))
     names = provider.choose(view)
     with h5py.File(geo, "r") as fd:
         assert list(fd[view["name"]]["sources"].asstr()[()]) == names
@@ -203,7 +204,7 @@ def test_projected_mode_descriptors_are_the_rendered_ones(env, tmp_path):
                conf={"validate": False})
     # the teacher variant of the global descriptor needs no checkpoint and lands in the real space
     f2, g2, _ = _build(env, tmp_path / "teacher", mode="projected", views=[view], ckpt=None,
-                       conf={"validate": False, "projected_global": "teacher"})
+                       conf={"validate": False, "global_descriptor": "teacher"})
     with h5py.File(g2, "r") as fd:
         d = fd[view["name"]]["global_descriptor"][()].astype(np.float32)
     assert d.shape == (env["gmodel"].dim,) and abs(np.linalg.norm(d) - 1) < 1e-2
@@ -218,7 +219,7 @@ def test_render_image_mode(env, tmp_path):
     with pytest.raises(ValueError, match="not a RenderImageNet"):
         B.main(None, feats, glob, env["ckpt"], tmp_path / "out", mode="render_image",
                dataset=env["dataset"], views=[view], conf={"validate": False})
-    net = B.RenderImageNet({"descriptor_dim": 64})
+    net = RenderImageNet({"descriptor_dim": 64})
     ckpt = save_checkpoint(tmp_path / "rin.pt", net, {"model": net.conf}, TEACHERS)
     _, _, geo = _build(env, tmp_path, mode="render_image", views=[view], ckpt=ckpt, conf={"validate": False})
     with h5py.File(feats, "r") as fd:
@@ -235,9 +236,9 @@ def test_raw_global_target_is_whitened_like_the_real_ones(env, tmp_path):
         d = fd[view["name"]]["global_descriptor"][()]
         assert d.shape == fd[env["db"][0]]["global_descriptor"].shape == (gm.dim,)
     # it is the database's whitening applied to RenderNet_G's raw output
-    provider = B.SourceProvider(env["dataset"], feats, B.default_conf, torch.device("cpu"))
+    provider = virtual_sources.SourceProvider(env["dataset"], feats, B.default_conf, torch.device("cpu"))
     out = render(view["camera"], view["cam_from_world"], [provider.get(n) for n in provider.choose(view)])
-    inp = B.network_inputs(out, view["camera"])
+    inp = network_inputs([out], (view["camera"]["width"], view["camera"]["height"]))
     inp.pop("size")
     net, _ = load_model(ckpt)
     with torch.no_grad():

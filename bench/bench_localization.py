@@ -44,7 +44,7 @@ import h5py
 import numpy as np
 import torch
 
-from hloc_rendernet import extract_features, localize, match_features, provenance
+from hloc_rendernet import extract_features, filenames, localize, match_features, provenance
 from hloc_rendernet import pose_refinement as pr
 from hloc_rendernet.build_virtual_db import REPORT_FILE
 from hloc_rendernet.datasets.inloc import InLocDataset
@@ -131,15 +131,16 @@ def ablation_files(outputs: Path, virtual_dir: Path | None = None) -> dict:
         raise ValueError(f"matcher {matcher!r} of {matches.name} is not a match_features conf")
     global_feats = _one([p for p in outputs.glob(f"global-feats-*{global_}.h5")], f"global features of {global_}")
     vdir = Path(virtual_dir) if virtual_dir else row_dir(outputs, PR_ROW)
-    prefix = f"InLoc_hloc-rendernet_{local}_{matcher}_{global_}{k}"
+
+    def logs(slug):
+        return filenames.logs(filenames.results(outputs, local, matcher, global_, int(k), slug))
     return {"local": local, "resize_max": resize_max, "global": global_, "num_retrieved": int(k), "matcher": matcher,
             "baseline": {"features": features, "global_features": global_feats, "pairs": pairs,
-                         "logs": outputs / f"{prefix}_baseline.txt_logs.json"},
+                         "logs": logs("baseline")},
             "va": {"features": vdir / features.name, "global_features": vdir / global_feats.name,
-                   "pairs": vdir / f"pairs-query-va-{global_}{k}.txt", "geometry": vdir / "virtual-geometry.h5",
-                   "report": vdir / REPORT_FILE, "dir": vdir,
-                   "logs": outputs / f"{prefix}_{row_slug(VA_ROW)}.txt_logs.json"},
-            "pr_logs": outputs / f"{prefix}_{row_slug(PR_ROW)}.txt_logs.json"}
+                   "pairs": filenames.pairs(vdir, global_, int(k), "va"), "geometry": vdir / "virtual-geometry.h5",
+                   "report": vdir / REPORT_FILE, "dir": vdir, "logs": logs(row_slug(VA_ROW))},
+            "pr_logs": logs(row_slug(PR_ROW))}
 
 
 def read_logs(path: Path) -> dict | None:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from hloc_rendernet import db_points, evaluate, localize, logger, provenance
+from hloc_rendernet import evaluate, localize, logger, filenames, provenance
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import FormatError, open_h5, parse_retrieval, read_poses, require_file
 
@@ -45,7 +45,7 @@ def run(outputs: Path, row: str, variants: list[dict], every: int = 1, dataset_d
     geometry = logs.get("virtual_geometry")
     features = Path(logs["features"])
     db3d = localize.Database3D(dataset.world_xyz, Path(geometry) if geometry else None,
-                               db_points.points_path(features))
+                               filenames.points3d(features))
     out = [{"variant": v, "seconds": {}, "poses": {}, "success": {}} for v in variants]
     with open_h5(features, what="features file") as ff, open_h5(Path(logs["matches"]), what="matches file") as fm:
         for i, query in enumerate(tqdm(queries, desc="bench_pnp")):

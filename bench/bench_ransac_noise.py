@@ -177,7 +177,7 @@ def main(outputs: Path, dataset_dir: Path, seeds=(0, 1, 2, 3), rows=DEFAULT_ROWS
                                          out_dir / f"{pipeline.row_slug(row)}-seed{seed}.txt", virtual_conf)
             evals.setdefault(row, {})[seed] = evaluate.evaluate(read_poses(results), truth)
             if seed == localize.confs["inloc"]["ransac_seed"]:
-                check_reproduces(outputs / pipeline.results_name(files, row), results)
+                check_reproduces(pipeline.results_path(files, outputs, row), results)
     table, differences = noise_table(evals), difference_table(evals)
     print(table, differences, sep="\n\n")
     if json_path is not None:

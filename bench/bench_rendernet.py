@@ -62,7 +62,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hloc_rendernet import provenance
+from hloc_rendernet import filenames, provenance
 from hloc_rendernet import virtual_sources
 from hloc_rendernet import virtual_views as vv
 from hloc_rendernet.build_virtual_db import default_conf as build_conf
@@ -269,7 +269,7 @@ def build_run(run: Path, workdir: Path, data: Path, global_name: str, checkpoint
     feats, glob = out / FEATURES, out / f"global-feats-xfeat-{global_name}.h5"
     shutil.copy(run / FEATURES, feats)
     shutil.copy(run / glob.name, glob)
-    shutil.copy(run / f"global-feats-xfeat-{global_name}-model.npz", out / f"{glob.stem}-model.npz")
+    shutil.copy(filenames.global_model(run / glob.name), filenames.global_model(glob))
     if pose_cache is not None and pose_cache.is_file():
         shutil.copy(pose_cache, out / POSE_CACHE)  # the cutout poses, recovered once (not part of the measure)
     cmd = [sys.executable, "-m", "hloc_rendernet.build_virtual_db", "--dataset", str(data), "--features", str(feats),
@@ -432,7 +432,7 @@ def main(run: Path, data: Path, global_name: str, checkpoint: Path | None, sizes
     tmp = tempfile.TemporaryDirectory() if workdir is None else None
     work = Path(tmp.name if tmp else workdir)
     work.mkdir(parents=True, exist_ok=True)
-    gm_path = run / f"global-feats-xfeat-{global_name}-model.npz"
+    gm_path = filenames.global_model(run / f"global-feats-xfeat-{global_name}.h5")
     gmodel = GlobalModel.load(gm_path)
     if checkpoint is None:
         checkpoint = untrained_checkpoint(work / f"rendernet-untrained-{global_name}.pt", gmodel, seed)

@@ -53,7 +53,7 @@ import numpy as np
 import torch
 
 from hloc_rendernet import build_virtual_db as B
-from hloc_rendernet import compat, extract_global, logger
+from hloc_rendernet import compat, logger, filenames
 from hloc_rendernet import match_features, provenance
 from hloc_rendernet import train as T
 from hloc_rendernet.io import list_h5_names, open_h5, require_file
@@ -218,7 +218,7 @@ def main(dataset_dir: Optional[Path], features: Path, checkpoints: Sequence[Path
     gmodel, gm_path, real_global = None, None, None
     if global_features is not None:
         global_features = Path(global_features)
-        gm_path = Path(global_model) if global_model else extract_global.model_path_of(global_features)
+        gm_path = Path(global_model) if global_model else filenames.global_model(global_features)
         require_file(gm_path, "fitted global model")
         gmodel = GlobalModel.load(gm_path)
     device = torch.device(conf["device"] or ("cuda" if torch.cuda.is_available() else "cpu"))

@@ -78,12 +78,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import logger, provenance
+from . import logger, filenames, provenance
 from . import virtual_views as vv
 from .compat import cast_like, check_teachers, global_target, local_teacher_of, match_global_space, reference_group
 from .conf import merge_conf
 from .datasets.inloc import InLocDataset
-from .extract_global import model_path_of
 from .io import FormatError, atomic_h5, list_h5_names, open_h5, require_file, write_group
 from .render import render
 from .render_image_net import load_render_image_net
@@ -252,7 +251,7 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     require_file(features, "features file")
     require_file(global_features, "global features file")
     global_model_path = Path(global_model) if global_model is not None else \
-        model_path_of(global_features)
+        filenames.global_model(global_features)
     if not global_model_path.is_file():
         raise FileNotFoundError(f"fitted global model not found: {global_model_path} (extract_global saves it beside "
                                 f"{global_features}; pass global_model otherwise)")

@@ -7,8 +7,8 @@ Localization needs, for each matched database keypoint, its world point: the rea
 (:func:`interpolate_xyz`). Reading that map once per (query, retrieved view) pair reads each cutout's map
 dozens of times; this step reads it once per database, samples every keypoint of the view, and writes
 
-- ``points3d-<features stem>.h5`` (:func:`points_path`) beside the features file (a name that globs for
-  ``feats-*.h5`` do not pick up): one group per database
+- ``points3d-<features stem>.h5`` (:func:`hloc_rendernet.filenames.points3d`) beside the features file (a name
+  that globs for ``feats-*.h5`` do not pick up): one group per database
   image name with ``points3d`` (N, 3) float64, the world point of keypoint i of that name's group in
   features.h5, NaN (the whole row) where the map has no 3D there. float64 because the map is float64 and
   :func:`interpolate_xyz` computes in float64: the stored points are the very values the pairwise read gave,
@@ -33,10 +33,9 @@ from typing import Callable, Iterable
 import numpy as np
 from tqdm import tqdm
 
-from . import logger, provenance
+from . import logger, filenames, provenance
 from .io import FormatError, atomic_h5, open_h5, require_file, write_group
 
-PREFIX = "points3d-"
 
 
 def interpolate_xyz(xyz: np.ndarray, keypoints: np.ndarray):
@@ -63,12 +62,6 @@ def interpolate_xyz(xyz: np.ndarray, keypoints: np.ndarray):
     return points, valid
 
 
-def points_path(features: Path) -> Path:
-    """The points file of a features file: ``points3d-<features stem>.h5`` beside it."""
-    features = Path(features)
-    return features.with_name(f"{PREFIX}{features.stem}.h5")
-
-
 def fingerprint(keypoints: np.ndarray) -> str:
     """sha1 of the keypoints (N, 2) as float64 (the exact values any stored dtype widens to) and their shape."""
     kp = np.ascontiguousarray(keypoints, dtype=np.float64)
@@ -93,13 +86,14 @@ def _keypoints(feature_file, name: str) -> np.ndarray:
 def main(features: Path, world_xyz: Callable[[str], np.ndarray], names: Iterable[str], output: Path | None = None,
          dataset_root: Path | None = None) -> Path:
     """Write the world points of the keypoints of ``names`` (real database views) into ``output``
-    (:func:`points_path` of features by default), skipping those already there with the same keypoints.
+    (:func:`hloc_rendernet.filenames.points3d` of features by default), skipping those already there with the same
+    keypoints.
 
     world_xyz: name -> (H, W, 3) per-pixel world 3D (read one view at a time); dataset_root: recorded, and a
     file of another root rebuilt. Returns the points file.
     """
     features = Path(features)
-    output = points_path(features) if output is None else Path(output)
+    output = filenames.points3d(features) if output is None else Path(output)
     require_file(features, "features file")
     names = list(dict.fromkeys(names))
     root = None if dataset_root is None else str(Path(dataset_root).resolve())  # the same root however spelt

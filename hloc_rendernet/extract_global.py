@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import extract_features, logger, provenance
+from . import extract_features, logger, filenames, provenance
 from .io import atomic_h5, list_h5_names, open_h5, write_group
 from .teachers import get_model
 from .teachers.global_descriptors import GlobalModel
@@ -134,11 +134,6 @@ def model_record(conf: dict, image_dir: Path, db_names: list[str], local_feature
         "local_features": provenance.file_identity(local_features)})
 
 
-def model_path_of(global_path: Path) -> Path:
-    """Where the global model fitted for a global-feats file lives: ``<its stem>-model.npz`` beside it."""
-    return Path(global_path).with_name(Path(global_path).stem + "-model.npz")
-
-
 def record(conf: dict, image_dir: Path, model_path: Path, local_features: Path | None, as_half: bool = True) -> dict:
     """The provenance record of a global-feats.h5: conf, the images' root, the fitted model's and the local
     features' identities (one group per name: names are added under the same record)."""
@@ -205,7 +200,7 @@ def main(conf: dict, image_dir: Path, export_dir: Path | None = None, db_list=No
             raise ValueError("Give either export_dir or global_path")
         global_path = Path(export_dir, conf["output"] + ".h5")
     global_path = Path(global_path)
-    model_path = Path(model_path) if model_path is not None else model_path_of(global_path)
+    model_path = Path(model_path) if model_path is not None else filenames.global_model(global_path)
     global_path.parent.mkdir(parents=True, exist_ok=True)
     if global_path.exists():  # refuse a file not ours before any work
         provenance.check_owned(global_path, "extract_global", "global features file")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import localize, logger, provenance
+from . import localize, logger, filenames, provenance
 from .datasets.inloc import IPHONE7_FOCAL
 from .geometry import camera_matrix, rotmat_to_qvec
 from .io import parse_retrieval
@@ -57,7 +57,7 @@ def _json_logs_from_inloc(pkl_path: Path, results: Path, conf: dict):
                          "num_correspondences": int(len(inliers)), "camera": ret["cfg"],
                          "retrieved": [{"name": n, "inliers": int(k)} for n, k in zip(log["db"], per_view)],
                          "qvec": rotmat_to_qvec(T[:3, :3]).tolist(), "tvec": T[:3, 3].tolist()}
-    Path(f"{results}_logs.json").write_text(json.dumps(out, indent=1))
+    filenames.logs(results).write_text(json.dumps(out, indent=1))
 
 
 class _SeededPycolmap(types.ModuleType):
@@ -104,7 +104,7 @@ def _hloc_localize(dataset_dir, retrieval, features, matches, results, skip_matc
     localize.check_inputs(retrieval, features, matches)
     rec = localize.record(getattr(dataset, "root", dataset_dir), retrieval, features, matches,
                           {**conf, "skip_matches": skip_matches}, backend="hloc")
-    written = [Path(results), Path(f"{results}_logs.json"), Path(f"{results}_logs.pkl")]
+    written = [Path(results), filenames.logs(results), filenames.logs(results, "pkl")]
     own = localize.record(getattr(dataset, "root", dataset_dir), retrieval, features, matches,
                           {**conf, "skip_matches": skip_matches})  # what the fallback below records
     if not overwrite and not written[2].exists() and _carry(written[:2], own):

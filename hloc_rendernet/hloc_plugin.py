@@ -53,7 +53,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from . import extract_features, extract_global, logger, match_features
+from . import extract_features, extract_global, filenames, logger, match_features
 from .io import open_h5
 from .teachers import get_model
 from .teachers.base_model import BaseModel
@@ -367,7 +367,7 @@ def fit_global(conf, image_dir: Path, db_list, local_features: Path | None = Non
             if export_dir is None:
                 raise ValueError("Give model_path, global_path or export_dir")
             global_path = Path(export_dir, conf["output"] + ".h5")
-        model_path = extract_global.model_path_of(global_path)
+        model_path = filenames.global_model(global_path)
     model_path = Path(model_path)
     kind = conf["model"]["name"]
     if kind == "vlad" and local_features is None:

@@ -36,7 +36,7 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from . import db_points, logger, provenance
+from . import db_points, logger, filenames, provenance
 from .datasets.inloc import InLocDataset, view_floor
 from .db_points import interpolate_xyz
 from .geometry import reprojection_inliers, rotmat_to_qvec
@@ -339,7 +339,7 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
     if not retrieval_dict:
         raise FormatError(f"retrieval pairs file {retrieval} has no pairs")
     check_inputs(retrieval, features, matches)
-    logs_path = Path(f"{results}_logs.json")
+    logs_path = filenames.logs(results)
     rec = record(getattr(dataset, "root", dataset_dir), retrieval, features, matches, conf, virtual_geometry, refiner)
     if provenance.prepare_all([Path(results), logs_path], rec, overwrite, "results file") == "reuse":
         # Why not recompute: at InLoc's scale one row's PnP is 10-40 minutes, and a rerun lists finished rows

@@ -18,7 +18,7 @@ import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
-from hloc_rendernet import backends, evaluate, extract_features, extract_global, logger, match_features
+from hloc_rendernet import backends, evaluate, extract_features, extract_global, filenames, logger, match_features
 from hloc_rendernet.datasets.inloc import InLocDataset
 
 DEFAULTS = {
@@ -91,16 +91,16 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, local: str = D
                                    overwrite=overwrite)
     global_feats = steps.extract_global(global_, dataset_dir, outputs, db_list=db_names, query_list=query_names,
                                         local_features=features, local_conf=lconf, overwrite=overwrite)
-    pairs = outputs / f"pairs-query-{global_}{num_retrieved}.txt"
+    pairs = filenames.pairs(outputs, global_, num_retrieved)
     steps.pairs_from_retrieval(global_feats, pairs, num_retrieved, query_list=query_names, db_list=db_names,
                                overwrite=overwrite)
     matches = steps.match(matcher, pairs, features, outputs,
-                          matches=outputs / f"matches-{local}-{matcher}_{pairs.stem}.h5", overwrite=overwrite)
-    results = outputs / f"InLoc_hloc-rendernet_{local}_{matcher}_{global_}{num_retrieved}_baseline.txt"
+                          matches=filenames.matches(outputs, local, matcher, pairs), overwrite=overwrite)
+    results = filenames.results(outputs, local, matcher, global_, num_retrieved, "baseline")
     steps.localize_baseline(dataset_dir, pairs, features, matches, results, dataset=dataset,
                             conf={"fallback_to_retrieved": gt is None}, overwrite=overwrite)  # reused if made so
     files = {"features": Path(features), "global_features": Path(global_feats),
-             "global_model": extract_global.model_path_of(global_feats), "pairs": pairs, "matches": Path(matches),
+             "global_model": filenames.global_model(global_feats), "pairs": pairs, "matches": Path(matches),
              "results": results, "db_names": db_names, "query_names": query_names, "local": local,
              "global": global_, "matcher": matcher, "num_retrieved": num_retrieved}
     if gt is None:

@@ -28,7 +28,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from hloc_rendernet import (build_virtual_db, evaluate, extract_features, extract_global, localize, logger,
+from hloc_rendernet import (build_virtual_db, evaluate, extract_features, extract_global, filenames, localize, logger,
                             match_features, pairs_from_overlaps, pairs_from_retrieval, provenance, train)
 from hloc_rendernet import virtual_views as vv
 from hloc_rendernet.conf import merge_conf
@@ -139,15 +139,15 @@ def database_files(dataset: InLocDataset, outputs: Path, local: str = inloc.DEFA
                                      overwrite=overwrite)
     global_feats = extract_global.main(extract_global.confs[global_], dataset.root, outputs, db_list=db_names,
                                        query_list=query_names, local_features=features, overwrite=overwrite)
-    pairs = outputs / f"pairs-query-{global_}{num_retrieved}.txt"
+    pairs = filenames.pairs(outputs, global_, num_retrieved)
     if not (pairs.exists() and provenance.read_record(pairs) is not None
             and provenance.read_record(pairs).get("conf", {}).get("backend") == "hloc"):  # the hloc backend's: kept
         pairs_from_retrieval.main(global_feats, pairs, num_retrieved, query_list=query_names, db_list=db_names,
                                   overwrite=overwrite)  # reused under a matching record, a hand-made file refused
     matches = match_features.main(match_features.confs[matcher], pairs, features, outputs,
-                                  matches=outputs / f"matches-{local}-{matcher}_{pairs.stem}.h5", overwrite=overwrite)
+                                  matches=filenames.matches(outputs, local, matcher, pairs), overwrite=overwrite)
     return {"features": Path(features), "global_features": Path(global_feats),
-            "global_model": extract_global.model_path_of(global_feats),
+            "global_model": filenames.global_model(global_feats),
             "pairs": pairs, "matches": Path(matches), "db_names": db_names, "query_names": query_names,
             "local": local, "global": global_, "matcher": matcher, "num_retrieved": num_retrieved}
 
@@ -202,12 +202,12 @@ def va_pairs(files: dict, vdb: dict, row_dir: Path, retrieval: str = "joint", ov
     together); ``augment``, the Baseline's real top k plus the virtual views of the joint top k."""
     if retrieval not in VA_RETRIEVALS:
         raise ValueError(f"va retrieval must be one of {VA_RETRIEVALS}, not {retrieval!r}")
-    pairs = row_dir / f"pairs-query-va-{files['global']}{files['num_retrieved']}.txt"
+    pairs = filenames.pairs(row_dir, files["global"], files["num_retrieved"], "va")
     pairs_from_retrieval.main(vdb["global_features"], pairs, files["num_retrieved"], query_list=files["query_names"],
                               db_list=files["db_names"] + vdb["virtual_names"], whiten=True, overwrite=overwrite)
     if retrieval == "joint":
         return pairs
-    augmented = pairs.with_name(pairs.name.replace("-va-", "-va-augment-"))
+    augmented = filenames.pairs(row_dir, files["global"], files["num_retrieved"], "va-augment")
     return pairs_from_retrieval.augment(files["pairs"], pairs, augmented,
                                         overwrite=overwrite)
 
@@ -224,7 +224,7 @@ def localize_va(dataset: InLocDataset, files: dict, vdb: dict, row_dir: Path, re
     return localize.main(dataset.root, pairs, vdb["features"], vdb["matches"], results, dataset=dataset,
                          virtual_geometry=vdb["geometry"], refiner=refiner,
                          conf={**(loc_conf or {}), "fallback_to_retrieved": fallback}, overwrite=overwrite,
-                         points3d=localize.db_points.points_path(files["features"]))  # the real views': the baseline's
+                         points3d=filenames.points3d(files["features"]))  # the real views': the baseline's
 
 
 def localize_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, checkpoints: dict, results: Path,
@@ -261,7 +261,7 @@ def oracle_pairs(dataset: InLocDataset, files: dict, outputs: Path, overwrite: b
     if not overlaps.exists():
         raise FileNotFoundError(f"the oracle retrieval row needs {overlaps} (the generator's ground truth of "
                                 "retrieval; the real InLoc has none)")
-    pairs = Path(outputs) / f"pairs-query-oracle{files['num_retrieved']}.txt"
+    pairs = filenames.oracle_pairs(outputs, files["num_retrieved"])
     pairs_from_overlaps.main(overlaps, pairs, files["num_retrieved"], query_list=files["query_names"],
                              db_list=files["db_names"], overwrite=overwrite)
     match_features.main(match_features.confs[files["matcher"]], pairs, files["features"], matches=files["matches"])
@@ -273,10 +273,10 @@ def refinement_conf(files: dict, refine_conf: dict | None = None) -> dict:
     return {**refine_defaults, **(refine_conf or {}), "matcher": files["matcher"]}
 
 
-def results_name(files: dict, row: str) -> str:
-    """The results file name of a row (hloc's InLoc naming, the row's slug last)."""
-    return f"InLoc_hloc-rendernet_{files['local']}_{files['matcher']}_{files['global']}" \
-           f"{files['num_retrieved']}_{row_slug(row)}.txt"
+def results_path(files: dict, outputs: Path, row: str) -> Path:
+    """The results file of a row in OUTPUTS (:func:`hloc_rendernet.filenames.results`, the row's slug last)."""
+    return filenames.results(outputs, files["local"], files["matcher"], files["global"], files["num_retrieved"],
+                         row_slug(row))
 
 
 def run_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, checkpoints: dict, gt: Path | None,
@@ -284,7 +284,7 @@ def run_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, checkpo
             thresholds: str = evaluate.DEFAULT_THRESHOLDS, strict: bool = False, overwrite: bool = False):
     """One row of :data:`ROWS` other than the stock Baseline; returns its evaluation (None without ground truth;
     thresholds, strict: the evaluation's; overwrite: see :func:`run`)."""
-    results = localize_row(dataset, files, outputs, row, checkpoints, outputs / results_name(files, row),
+    results = localize_row(dataset, files, outputs, row, checkpoints, results_path(files, outputs, row),
                            fallback=gt is None, refine_conf=refine_conf, build_conf=build_conf,
                            virtual_conf=virtual_conf, overwrite=overwrite)
     if gt is None:
@@ -395,7 +395,7 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
         try:
             vdir = row_dir(outputs, "VA (RenderNet)")  # its joint retrieval (an augmented one may be beside it)
             figures.main(dataset_dir, vdir, outputs / "fig4.png", dataset=dataset, gt=gt,
-                         pairs=vdir / f"pairs-query-va-{files['global']}{files['num_retrieved']}.txt",
+                         pairs=filenames.pairs(vdir, files["global"], files["num_retrieved"], "va"),
                          conf={"thresholds": thresholds}, overwrite=overwrite)
         except provenance.ProvenanceError:
             raise

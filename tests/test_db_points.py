@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hloc_rendernet import db_points, geometry, io, localize, match_features, provenance
+from hloc_rendernet import db_points, geometry, io, localize, match_features, filenames, provenance
 from hloc_rendernet.io import FormatError
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -121,7 +121,7 @@ def test_localization_is_identical_with_and_without_the_points_file(env, feats, 
     results = localize.main(None, pairs, feats, matches, tmp_path / "results.txt", conf=conf, dataset=counting)
     assert counting.reads == Counter(db)  # every retrieved view once, while building the points file
     with h5py.File(feats, "r") as ff, h5py.File(matches, "r") as fm:
-        db3d = localize.Database3D(None, points3d=db_points.points_path(feats))  # no per-pixel 3D to fall back to
+        db3d = localize.Database3D(None, points3d=filenames.points3d(feats))  # no per-pixel 3D to fall back to
         stored = localize.localize_query(query, camera, db, db3d, ff, fm, conf)
         db3d.close()
     assert per_pair["success"] and per_pair["num_inliers"] >= conf["min_inliers"]

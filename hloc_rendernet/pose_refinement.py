@@ -21,9 +21,8 @@ the same evidence, so the rule does not depend on how many retrieved views the c
 constant to tune. ``inlier_ratio`` (the earlier default) keeps the refined pose when its own PnP has at least
 ``min_inlier_ratio`` (0.5) times the inliers of the pose it refines: it compares one rendered view's inliers with
 those of up to k pooled views, so its constant depends on k. ``more_inliers`` asks for strictly more inliers than
-the previous PnP (almost never: 1 of 20 demo queries); ``always`` keeps any successful refined pose.
-On three demo seeds (60 queries; the development set, not the benchmark) ``shared_inliers`` and ``inlier_ratio``
-gave the same table; ``always`` lost 10 points at some threshold on every seed.
+the previous PnP; ``always`` keeps any successful refined pose (how the rules compared on the development set:
+docs/design.md, "PR keeps the refined pose when the shared correspondences support it better").
 ``rounds`` repeats 1-4 from the pose kept (the paper: one round). Each round's log records the sources, the
 matches, the inliers, the refined pose and whether it was kept.
 """

@@ -69,7 +69,7 @@ default_conf = {
     "distance": 2.0,                 # d (m): horizontal offset from the scan centre
     "directions": ["front", "back", "left", "right"],
     "yaws": list(range(0, 360, 30)),  # degrees, relative to the scan's yaw 0
-    "pitch": 0.0,
+    "pitch": 0,                      # degrees
     "camera": None,                  # None: the camera of the scan's cutouts
     # validity
     "min_coverage": 0.5,             # fraction of the view's cells hit by projected points

@@ -82,7 +82,7 @@ def main(preset: str, seed: int, data: Path, num_db: int, num_queries: int, num_
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--preset", default="demo", choices=sorted(synthetic.PRESETS))
+    parser.add_argument("--preset", default="demo", choices=sorted(synthetic.INLOC_PRESETS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--data", type=Path, help="dataset dir (default outputs/{preset}-{seed}/dataset)")
     parser.add_argument("--num_db", type=int, default=24)

@@ -73,7 +73,7 @@ def main(dataset_dir: Path, outputs: Path, global_confs=("gem", "vlad"), min_ove
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--preset", default="benchmark", choices=sorted(synthetic.PRESETS))
+    parser.add_argument("--preset", default="benchmark", choices=sorted(synthetic.INLOC_PRESETS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--data", type=Path, help="dataset dir (default OUTPUTS/dataset)")
     parser.add_argument("--outputs", type=Path, required=True)

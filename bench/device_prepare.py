@@ -122,7 +122,7 @@ def main(outputs: Path, preset: str = "tiny", seed: int = 0, dataset_dir: Path |
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--outputs", type=Path, required=True)
-    parser.add_argument("--preset", default="tiny", choices=sorted(synthetic.PRESETS))
+    parser.add_argument("--preset", default="tiny", choices=sorted(synthetic.INLOC_PRESETS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--dataset", type=Path, help="an existing InLoc-layout dataset instead of generating one")
     parser.add_argument("--floors", nargs="+", help="a subset: these floors only")

@@ -59,7 +59,7 @@ def run(preset: str = "demo", seed: int = 0, outputs: Path | None = None, data: 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--preset", default="demo", choices=sorted(synthetic.PRESETS))
+    parser.add_argument("--preset", default="demo", choices=sorted(synthetic.INLOC_PRESETS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--data", type=Path, help="where the generated dataset goes (default OUTPUTS/dataset)")
     which = parser.add_mutually_exclusive_group()

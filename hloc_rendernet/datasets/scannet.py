@@ -16,6 +16,7 @@ View names are ``sceneXXXX_YY/color/{i}.jpg``, relative to the folder that holds
 
 from __future__ import annotations
 
+import json
 from functools import partial
 from pathlib import Path
 from typing import Optional
@@ -214,11 +215,30 @@ class ScanNetScene:
         return f"ScanNetScene({str(self.root)!r})"
 
 
+def _check_not_unfinished(root: Path):
+    """Refuse the scannet/ folder of a synthetic dataset whose generation was stopped (or is still running): its
+    partial marker is beside the folder until the run completes."""
+    from .synthetic.generate import PARTIAL_MARKER
+    partial = root.parent / PARTIAL_MARKER
+    if root.name == "scannet" and partial.is_file():
+        try:
+            marker = json.loads(partial.read_text())
+            what = f"preset {marker['preset']!r}, seed {marker['seed']}"
+        except (OSError, ValueError, KeyError, TypeError):
+            what = "the same preset and seed"
+        raise FileNotFoundError(
+            f"{root} belongs to an unfinished synthetic generation ({partial} is there: the run was stopped or is "
+            f"still running); run the generator on {root.parent} again with {what} (it resumes where it stopped), "
+            "then read its sequences")
+
+
 def list_scenes(root: Path, **kwargs) -> list[ScanNetScene]:
-    """The scenes (sub-folders with a color/ folder) of a directory, sorted by name."""
+    """The scenes (sub-folders with a color/ folder) of a directory, sorted by name. The scannet/ folder of an
+    unfinished synthetic generation is refused."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"ScanNet directory not found: {root}")
+    _check_not_unfinished(root)
     scenes = [ScanNetScene(p, **kwargs) for p in sorted(root.iterdir()) if (p / "color").is_dir()]
     if not scenes:
         raise FileNotFoundError(f"no ScanNet scenes (sub-folders with color/) in {root}")

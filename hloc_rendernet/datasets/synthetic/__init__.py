@@ -159,12 +159,14 @@ from .cameras import (camera_rays, cutout_camera, cutout_name, cutout_pose, quer
                       render_view, view_overlap)
 from .generate import MARKER, PARTIAL_MARKER, dataset_knobs, main
 from .layout import build_floor
-from .presets import (CUTOUT_PITCHES, CUTOUT_YAWS, FLOORS, GENERATOR_VERSION, PRESETS, QUERY_DIR, SCAN_KNOBS_OFF,
-                      per_floor, resolve_preset)
+from .presets import (CUTOUT_PITCHES, CUTOUT_YAWS, FLOORS, GENERATOR_VERSION, INLOC_PRESETS, PRESETS, QUERY_DIR,
+                      SCAN_KNOBS_OFF, per_floor, resolve_preset)
 from .scene import Scene
+from .sequences import sequence_building
 from .writers import RESUME_DIR, scan_measurement
 
-__all__ = ["CUTOUT_PITCHES", "CUTOUT_YAWS", "FLOORS", "GENERATOR_VERSION", "MARKER", "PARTIAL_MARKER",
-           "PRESETS", "QUERY_DIR", "RESUME_DIR", "SCAN_KNOBS_OFF", "Scene", "build_floor", "camera_rays",
-           "cutout_camera", "cutout_name", "cutout_pose", "dataset_knobs", "main", "per_floor", "query_camera",
-           "query_points", "render_query", "render_view", "resolve_preset", "scan_measurement", "view_overlap"]
+__all__ = ["CUTOUT_PITCHES", "CUTOUT_YAWS", "FLOORS", "GENERATOR_VERSION", "INLOC_PRESETS", "MARKER",
+           "PARTIAL_MARKER", "PRESETS", "QUERY_DIR", "RESUME_DIR", "SCAN_KNOBS_OFF", "Scene", "build_floor",
+           "camera_rays", "cutout_camera", "cutout_name", "cutout_pose", "dataset_knobs", "main", "per_floor",
+           "query_camera", "query_points", "render_query", "render_view", "resolve_preset", "scan_measurement",
+           "sequence_building", "view_overlap"]

@@ -1,5 +1,6 @@
 """The generation driver: the dataset's marker (generator, version, preset, seed, knobs), resuming an unfinished
-run, clearing the generator's outputs, :func:`main` and the command line."""
+run, clearing the generator's outputs, :func:`main` (an InLoc-layout dataset, or only training sequences) and the
+command line."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from ...io import write_intrinsics, write_poses
 from .cameras import query_camera
 from .layout import build_floor
 from .presets import FLOORS, GENERATOR_VERSION, PRESETS, SCAN_KNOBS_OFF, resolve_preset
+from .sequences import SCENE_NAME, generate_sequences
 from .writers import RESUME_DIR, _fast_mat_compression, _generate_floor, _generate_scannet
 
 MARKER = "synthetic.json"
@@ -78,28 +80,46 @@ def _clear(output: Path):
             p.unlink()
 
 
-def main(output, preset="demo", seed: int = 0, overwrite: bool = False, workers: int | None = None) -> Path:
-    """Generate the dataset into ``output`` (returns it); a no-op if it is already there.
+def _but_scenes(marker) -> dict | None:
+    """A marker without its number of training sequences (None if it is not a marker)."""
+    if not isinstance(marker, dict) or not isinstance(marker.get("config"), dict):
+        return None
+    return {**marker, "config": {k: v for k, v in marker["config"].items() if k != "scannet_scenes"}}
 
-    preset: ``tiny`` | ``demo`` | ``benchmark`` | ``inloc``, or a dict of knobs overriding ``base``.
-    Refuses to write into a non-empty directory that is not an output of the same
-    (preset, seed) unless ``overwrite``; with ``overwrite`` only the generator's own entries
-    (database/, query/, scannet/, the root text files and markers) are deleted first.
-    workers: rendering threads (default: up to 4 CPU cores); the output does not depend on it.
-    """
-    workers = min(4, os.cpu_count() or 1) if workers is None else max(1, int(workers))
-    output = Path(output)
-    name, knobs = resolve_preset(preset)
-    marker = _marker(name, seed, knobs)
-    state = _output_state(output, marker)
+
+def _check_state(output: Path, name: str, seed: int, state: str, overwrite: bool) -> bool:
+    """True if the dataset is complete (nothing to do); raises if output is someone else's."""
     if state == "complete" and not overwrite:
         logger.info(f"Synthetic dataset ({name}, seed {seed}) already in {output}.")
-        return output
+        return True
     if state == "foreign" and not overwrite:
         raise FileExistsError(
             f"{output} is not empty and is not a synthetic dataset of preset {name!r} with seed {seed}; "
             "choose another directory or pass --overwrite (overwrite=True) to replace the generator's "
             "files in it.")
+    return False
+
+
+def main(output, preset="demo", seed: int = 0, overwrite: bool = False, workers: int | None = None) -> Path:
+    """Generate the dataset into ``output`` (returns it); a no-op if it is already there.
+
+    preset: ``tiny`` | ``demo`` | ``benchmark`` | ``inloc`` (InLoc-layout datasets) | ``sequences`` (only the
+    training sequences, ``output/scannet/``), or a dict of knobs overriding ``base``.
+    Refuses to write into a non-empty directory that is not an output of the same
+    (preset, seed) unless ``overwrite``; with ``overwrite`` only the generator's own entries
+    (database/, query/, scannet/, the root text files and markers) are deleted first.
+    workers: rendering threads (default: up to 4 CPU cores); for ``sequences``, worker processes, one scene each.
+    The output does not depend on it.
+    """
+    workers = min(4, os.cpu_count() or 1) if workers is None else max(1, int(workers))
+    output = Path(output)
+    name, knobs = resolve_preset(preset)
+    if knobs.get("sequences_only"):
+        return _main_sequences(output, name, knobs, seed, overwrite, workers)
+    marker = _marker(name, seed, knobs)
+    state = _output_state(output, marker)
+    if _check_state(output, name, seed, state, overwrite):
+        return output
     # an unfinished run of the very same preset, seed and knobs resumes: each item's files are written atomically
     # and its resume-cache entry after them, so what is cached is complete and identical to a fresh run's
     resume = state == "ours" and not overwrite and _read_json(output / PARTIAL_MARKER) == marker
@@ -135,6 +155,36 @@ def main(output, preset="demo", seed: int = 0, overwrite: bool = False, workers:
     return output
 
 
+def _main_sequences(output: Path, name: str, knobs: dict, seed: int, overwrite: bool, workers: int) -> Path:
+    """:func:`main` for a sequences-only preset: ``output/scannet/sceneXXXX_00`` and the markers. An unfinished or
+    complete run of the same preset, seed and knobs but for ``scannet_scenes`` goes on from the scenes it has
+    (scene k does not depend on the number of scenes); each scene's finished frames are kept."""
+    marker = _marker(name, seed, knobs)
+    state = _output_state(output, marker)
+    if _check_state(output, name, seed, state, overwrite):
+        return output
+    last = _read_json(output / PARTIAL_MARKER) if (output / PARTIAL_MARKER).exists() else _read_json(output / MARKER)
+    resume = state == "ours" and not overwrite and _but_scenes(last) == _but_scenes(marker)
+    if state != "empty" and not resume:
+        _clear(output)
+    output.mkdir(parents=True, exist_ok=True)
+    (output / PARTIAL_MARKER).write_text(json.dumps(marker, indent=1, sort_keys=True) + "\n")
+    (output / MARKER).unlink(missing_ok=True)  # after the partial marker: a kill in between still resumes
+    n = int(knobs["scannet_scenes"])
+    for p in sorted((output / "scannet").glob("scene*_00")) if resume else []:
+        m = SCENE_NAME.fullmatch(p.name)
+        if m and int(m.group(1)) >= n and p.is_dir():
+            shutil.rmtree(p)
+    logger.info(f"{'Resuming' if resume else 'Generating'} the training sequences ({name}, seed {seed}, {n} scenes "
+                f"of {knobs['scannet_frames']} frames) in {output}.")
+    start = time.perf_counter()
+    generate_sequences(output, knobs, seed, workers)
+    (output / MARKER).write_text(json.dumps(marker, indent=1, sort_keys=True) + "\n")
+    (output / PARTIAL_MARKER).unlink()
+    logger.info(f"Training sequences written to {output / 'scannet'} in {time.perf_counter() - start:.0f} s.")
+    return output
+
+
 def _cli():
     from . import __doc__ as package_doc  # the package's first line describes the command
     parser = argparse.ArgumentParser(description=package_doc.split("\n")[0])
@@ -142,9 +192,15 @@ def _cli():
     parser.add_argument("--preset", default="demo", choices=sorted(PRESETS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--overwrite", action="store_true")
-    parser.add_argument("--workers", type=int, default=None, help="rendering threads")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="rendering threads (sequences: worker processes, one scene each)")
+    parser.add_argument("--scenes", type=int, default=None,
+                        help="number of ScanNet-layout sequences (the preset's scannet_scenes); with the sequences "
+                             "preset, a complete or unfinished output keeps the scenes it has")
     args = parser.parse_args()
+    preset = args.preset if args.scenes is None else \
+        {"base": args.preset, "name": args.preset, "scannet_scenes": args.scenes}
     try:
-        main(args.output, args.preset, args.seed, args.overwrite, args.workers)
+        main(args.output, preset, args.seed, args.overwrite, args.workers)
     except FileExistsError as e:
         parser.error(str(e))

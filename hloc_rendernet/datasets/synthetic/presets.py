@@ -119,6 +119,31 @@ PRESETS["inloc"] = {**PRESETS["benchmark"],
                     "scan_exposure": (0.7, 1.4),
                     "scan_white_balance": 0.04}
 
+# Only training sequences, at scale: no InLoc database or queries (``sequences_only``); each scene's building is
+# drawn from these ranges (a number, or a (min, max) range drawn per scene). See "The sequences preset" in the
+# package docstring and the sequences module.
+PRESETS["sequences"] = {"sequences_only": True,
+                        "scannet_scenes": 40,
+                        "scannet_frames": 100,
+                        "scannet_rooms": (3, 10),
+                        "scannet_color_size": (640, 480),
+                        "scannet_depth_size": (320, 240),
+                        "scannet_step": 0.3,
+                        "room_size": (2.6, 8.5),
+                        "corridor_width": (1.6, 3.4),
+                        "storey_height": (2.5, 3.5),
+                        "room_door_prob": (0.2, 0.6),
+                        "pillar_prob": 0.4,
+                        "furniture_density": (0.04, 0.2),
+                        "poster_density": (0.02, 0.25),
+                        "window_prob": (0.0, 1.0),
+                        "bare_wall_prob": (0.1, 0.7),
+                        "accent_wall_prob": (0.0, 0.6),
+                        "texture_repeat_prob": (0.0, 0.7),
+                        "jpeg_quality": 92}
+# The presets that write an InLoc-layout dataset (floors, cutouts, queries; pipelines and benches run on them).
+INLOC_PRESETS = tuple(n for n, k in PRESETS.items() if not k.get("sequences_only"))
+
 FLOORS = ("DUC1", "DUC2")
 BUILDING = "DUC"  # building name in InLoc's file names, for both floors
 
@@ -175,7 +200,11 @@ def per_floor(value, floor: str):
 
 
 def _knobs(preset) -> dict:
-    """Knobs from a preset name, an override dict, or a complete knobs dict."""
+    """Knobs of an InLoc-layout dataset from a preset name, an override dict, or a complete knobs dict."""
     if isinstance(preset, dict) and set(PRESETS["tiny"]) <= set(preset):
         return preset
-    return resolve_preset(preset)[1]
+    name, knobs = resolve_preset(preset)
+    if knobs.get("sequences_only"):
+        raise ValueError(f"Preset {name!r} writes only ScanNet-layout training sequences: it has no floors, "
+                         f"cutouts or queries (InLoc-layout presets: {list(INLOC_PRESETS)}).")
+    return knobs

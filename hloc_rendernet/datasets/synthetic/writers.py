@@ -28,6 +28,7 @@ from .scene import Scene
 
 _MAT_HEADER = b"MATLAB 5.0 MAT-file, Platform: posix, Created by: hloc_rendernet.datasets.synthetic"
 RESUME_DIR = ".synthetic-resume"  # per-item by-products of an unfinished run (removed when complete)
+SCANNET_INTRINSICS = ("intrinsic_color.txt", "intrinsic_depth.txt", "extrinsic_color.txt", "extrinsic_depth.txt")
 
 
 class _FastZlib:
@@ -164,14 +165,14 @@ def _save_npz_atomically(path: Path, **arrays):
     _replace_atomically(path, buf.getvalue())
 
 
-def _pmap(fn, items, workers: int, desc: str):
+def _pmap(fn, items, workers: int, desc: str, progress: bool = True):
     """fn over items in order, on a pool of threads (numpy, zlib and JPEG release the GIL).
     Each task's output depends only on its item, so the result does not depend on workers."""
     items = list(items)
     if workers <= 1:
-        return [fn(x) for x in tqdm(items, desc=desc, leave=False)]
+        return [fn(x) for x in tqdm(items, desc=desc, leave=False, disable=not progress)]
     with concurrent.futures.ThreadPoolExecutor(workers) as ex:
-        return list(tqdm(ex.map(fn, items), total=len(items), desc=desc, leave=False))
+        return list(tqdm(ex.map(fn, items), total=len(items), desc=desc, leave=False, disable=not progress))
 
 
 def _generate_floor(scene: Scene, knobs: dict, root: Path, workers: int):
@@ -346,42 +347,48 @@ def _k4(camera) -> str:
     return "\n".join(_fmt_matrix(K)) + "\n"
 
 
+def _write_scannet_scene(scene: Scene, knobs: dict, seed: int, stream: str, name: str, base: Path, workers: int,
+                         progress: bool = True):
+    """One ScanNet-layout sequence ``name`` into the scene folder ``base``: a walk through ``scene`` (its draws from
+    the streams (seed, stream, name, ...)), its intrinsics, and per frame color/i.jpg, depth/i.png and pose/i.txt.
+    A frame whose pose file (written last) exists is complete and is not rendered again."""
+    poses = _scannet_walk(scene, knobs, _rng(seed, stream, name, "walk"))
+    for sub in ("color", "depth", "pose", "intrinsic"):
+        (base / sub).mkdir(parents=True, exist_ok=True)
+    cw, ch = knobs["scannet_color_size"]
+    dw, dh = knobs["scannet_depth_size"]
+    cam_c = make_camera(cw, ch, 0.9 * cw)
+    cam_d = make_camera(dw, dh, 0.9 * dw)
+    eye = "\n".join(_fmt_matrix(np.eye(4))) + "\n"
+    for file, text in zip(SCANNET_INTRINSICS, (_k4(cam_c), _k4(cam_d), eye, eye)):
+        _replace_atomically(base / "intrinsic" / file, text.encode())
+    look = {**knobs, "exposure": (0.85, 1.15), "white_balance": 0.03, "gamma": (0.95, 1.05),
+            "noise_sigma": 1.5, "blur_sigma": 0.4, "vignetting": 0.1}
+
+    def do_frame(i):
+        T = poses[i]
+        if (base / "pose" / f"{i}.txt").exists():  # written last: the frame is complete
+            return
+        col = _render(scene, cam_c, T)
+        rgb = np.rint(_phone_look(col["rgb"], _rng(seed, stream, name, "look", i), look)).astype(np.uint8)
+        dep = _render(scene, cam_d, T)
+        _, dirs = camera_rays(cam_d, T)
+        zdir = (dirs @ T[:3, :3].T)[:, 2].reshape(dh, dw)
+        z = dep["depth"] * zdir
+        z_mm = np.where(np.isfinite(z), np.clip(np.round(z * 1000), 0, 65535), 0).astype(np.uint16)
+        _write_jpg(base / "color" / f"{i}.jpg", rgb, knobs["jpeg_quality"])
+        _write_image(base / "depth" / f"{i}.png", z_mm)
+        _replace_atomically(base / "pose" / f"{i}.txt", ("\n".join(_fmt_matrix(invert_pose(T))) + "\n").encode())
+
+    _pmap(do_frame, range(len(poses)), workers, f"{stream} {name}", progress)
+
+
 def _generate_scannet(knobs: dict, seed: int, root: Path, workers: int):
+    """The InLoc-layout presets' training sequences: scene k walks through a building of the floor style
+    ``FLOOR_STYLES`` alternates, drawn from the streams (seed, "scannet-sceneXXXX_00", ...)."""
     styles = list(FLOOR_STYLES)
     for k in range(knobs["scannet_scenes"]):
         name = f"scene{k:04d}_00"
         style = {**FLOOR_STYLES[styles[k % 2]], "offset": (0.0, 0.0, 0.0)}
         scene = _build_scene(knobs, seed, f"scannet-{name}", style, knobs["scannet_rooms"])
-        poses = _scannet_walk(scene, knobs, _rng(seed, "scannet", name, "walk"))
-        base = root / "scannet" / name
-        for sub in ("color", "depth", "pose", "intrinsic"):
-            (base / sub).mkdir(parents=True, exist_ok=True)
-        cw, ch = knobs["scannet_color_size"]
-        dw, dh = knobs["scannet_depth_size"]
-        cam_c = make_camera(cw, ch, 0.9 * cw)
-        cam_d = make_camera(dw, dh, 0.9 * dw)
-        (base / "intrinsic" / "intrinsic_color.txt").write_text(_k4(cam_c))
-        (base / "intrinsic" / "intrinsic_depth.txt").write_text(_k4(cam_d))
-        (base / "intrinsic" / "extrinsic_color.txt").write_text("\n".join(_fmt_matrix(np.eye(4))) + "\n")
-        (base / "intrinsic" / "extrinsic_depth.txt").write_text("\n".join(_fmt_matrix(np.eye(4))) + "\n")
-        look = {**knobs, "exposure": (0.85, 1.15), "white_balance": 0.03, "gamma": (0.95, 1.05),
-                "noise_sigma": 1.5, "blur_sigma": 0.4, "vignetting": 0.1}
-
-        def do_frame(i, scene=scene, poses=poses, base=base, name=name, cam_c=cam_c, cam_d=cam_d,
-                     dw=dw, dh=dh, look=look):
-            T = poses[i]
-            if (base / "pose" / f"{i}.txt").exists():  # written last: the frame is complete
-                return
-            col = _render(scene, cam_c, T)
-            rgb = np.rint(_phone_look(col["rgb"], _rng(seed, "scannet", name, "look", i), look)).astype(np.uint8)
-            dep = _render(scene, cam_d, T)
-            _, dirs = camera_rays(cam_d, T)
-            zdir = (dirs @ T[:3, :3].T)[:, 2].reshape(dh, dw)
-            z = dep["depth"] * zdir
-            z_mm = np.where(np.isfinite(z), np.clip(np.round(z * 1000), 0, 65535), 0).astype(np.uint16)
-            _write_jpg(base / "color" / f"{i}.jpg", rgb, knobs["jpeg_quality"])
-            _write_image(base / "depth" / f"{i}.png", z_mm)
-            _replace_atomically(base / "pose" / f"{i}.txt", ("\n".join(_fmt_matrix(invert_pose(T))) + "\n").encode())
-
-        _pmap(do_frame, range(len(poses)), workers, f"scannet {name}")
-
+        _write_scannet_scene(scene, knobs, seed, "scannet", name, root / "scannet" / name, workers)

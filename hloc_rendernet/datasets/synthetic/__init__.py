@@ -14,7 +14,8 @@ and writes::
     DIR/scannet/scene0000_00/{color/i.jpg, depth/i.png, pose/i.txt, intrinsic/*.txt}
     DIR/synthetic.json                  marker (preset, seed, version), written last
 
-so that the code that reads the real InLoc (and ScanNet) runs unchanged on it.
+so that the code that reads the real InLoc (and ScanNet) runs unchanged on it. The ``sequences`` preset writes only
+training sequences, at scale (``DIR/scannet/`` and the marker; see "The sequences preset" below).
 
 Conventions
 -----------
@@ -43,7 +44,10 @@ Conventions
 Python API
 ----------
 ``main(output, preset="demo", seed=0, overwrite=False, workers=None) -> Path``
-    write (or find) the dataset; ``preset`` is a name or a dict of knobs with ``base``.
+    write (or find) the dataset; ``preset`` is a name or a dict of knobs with ``base`` (``INLOC_PRESETS`` are the
+    names that write an InLoc-layout dataset).
+``sequence_building(knobs, seed, k) -> (Scene, knobs)``
+    the building of training sequence k of the ``sequences`` preset, and the knobs drawn for it.
 ``build_floor(preset, seed, floor) -> Scene``
     the floor's geometry; ``scene.raycast(origins, dirs, moved=False)`` ->
     dict(depth, points, colors, box_id, face, material); ``scene.scans`` = [(scan_id,
@@ -56,7 +60,8 @@ Python API
 Modules: ``presets`` (the knobs, conventions and seeded random streams), ``textures`` (texture pool, materials),
 ``scene`` (``Scene`` and its ray casting), ``layout`` (a floor's rooms, walls, furniture, lights and scans),
 ``cameras`` (cameras, rendering, query poses, overlaps), ``writers`` (the files of a floor and of the ScanNet
-sequences), ``generate`` (marker, resume, ``main`` and the command line).
+sequences), ``sequences`` (the ``sequences`` preset's buildings and its scene-by-scene generation in worker
+processes), ``generate`` (marker, resume, ``main`` and the command line).
 
 Difficulty knobs (keys of each ``PRESETS`` entry; pass a dict to ``main`` to override them)
 ----------------------------------------------------------------------------------------
@@ -120,6 +125,17 @@ Overlaps
 ScanNet sequences
     scannet_scenes, scannet_frames, scannet_rooms, scannet_color_size, scannet_depth_size,
     scannet_step (metres between frames)
+The sequences preset (its own knobs; each a number or a (min, max) range drawn per scene)
+    sequences_only          no floors, cutouts or queries: only DIR/scannet/.
+    scannet_rooms           rooms along the corridor of a scene's building (integers).
+    room_size, corridor_width
+                            metres; a building's rooms are 0.75 - 1.25 times its drawn width and 0.85 - 1.15 times
+                            its drawn depth, its corridor 0.9 - 1.1 times its drawn width.
+    storey_height           metres, on a 5 cm grid without the floor styles' 2.7 and 3.0 m.
+    room_door_prob, pillar_prob
+                            doors between neighbouring rooms; pillars in the large rooms.
+    furniture_density, poster_density, window_prob, bare_wall_prob, accent_wall_prob, texture_repeat_prob
+                            as above, drawn per scene.
 Output
     jpeg_quality
 
@@ -153,6 +169,19 @@ was run on it; where a value departs from InLoc's, the reason is given.
   of them: ``query_min_scan_dist`` 2 m to every scan, ``query_max_scan_dist`` 4 m to the nearest one (beyond
   that the scale change defeats a single-scale detector).
 - Evaluation: InLoc's leaderboard thresholds, (0.25 m, 10 deg) / (0.5 m, 10 deg) / (1 m, 10 deg).
+
+The sequences preset
+--------------------
+Training data at scale for RenderNet's pretraining (the paper pretrains on ScanNet): ``scannet_scenes`` 40 walks of
+``scannet_frames`` 100 frames (640 x 480 colour, 320 x 240 depth, ~0.3 m apart), each through a building of its own,
+in the layout ``datasets.scannet`` and the trainer read (``data.scannet_dir: DIR/scannet``, or ``data.synthetic:
+{preset: sequences, seed: N}`` to generate it there). Without the InLoc database and queries, the other presets'
+cost is not paid for sequences that do not need it. The buildings are never a benchmark's: every building of an
+InLoc-layout preset, of any seed, has a storey height of 3.0 or 2.7 m (the two floor styles) and a sequence
+building never has (and draws from random streams of its own; module ``sequences``). Scene k depends only on the
+seed and the other knobs, so the scenes are made by worker processes (``--workers``, one scene each: the scenes
+share nothing, and processes are not bound by the GIL as the renderer's threads are), a killed run resumes at the
+frames it had not written, and asking for more scenes (``--scenes``) keeps the ones written.
 """
 
 from .cameras import (camera_rays, cutout_camera, cutout_name, cutout_pose, query_camera, query_points, render_query,

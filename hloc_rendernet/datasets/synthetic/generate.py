@@ -18,7 +18,7 @@ from ...io import write_intrinsics, write_poses
 from .cameras import query_camera
 from .layout import build_floor
 from .presets import FLOORS, GENERATOR_VERSION, PRESETS, SCAN_KNOBS_OFF, resolve_preset
-from .sequences import SCENE_NAME, generate_sequences
+from .sequences import SCENE_NAME, check_knobs, generate_sequences
 from .writers import RESUME_DIR, _fast_mat_compression, _generate_floor, _generate_scannet
 
 MARKER = "synthetic.json"
@@ -159,6 +159,7 @@ def _main_sequences(output: Path, name: str, knobs: dict, seed: int, overwrite: 
     """:func:`main` for a sequences-only preset: ``output/scannet/sceneXXXX_00`` and the markers. An unfinished or
     complete run of the same preset, seed and knobs but for ``scannet_scenes`` goes on from the scenes it has
     (scene k does not depend on the number of scenes); each scene's finished frames are kept."""
+    check_knobs(knobs)
     marker = _marker(name, seed, knobs)
     state = _output_state(output, marker)
     if _check_state(output, name, seed, state, overwrite):

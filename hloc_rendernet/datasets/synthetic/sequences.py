@@ -80,6 +80,16 @@ def storey_heights(value) -> np.ndarray:
     return grid
 
 
+def check_knobs(knobs: dict):
+    """Raise ValueError unless every per-scene knob is a number or a (min, max) range that leaves a storey height."""
+    for key in ("scannet_rooms", "room_size", "corridor_width", "room_door_prob") + BUILDING_KNOBS:
+        _range(knobs[key], key)
+    storey_heights(knobs["storey_height"])
+    if int(knobs["scannet_scenes"]) < 0 or int(knobs["scannet_frames"]) < 1:
+        raise ValueError(f"scannet_scenes {knobs['scannet_scenes']} and scannet_frames {knobs['scannet_frames']}: "
+                         "expected at least 0 scenes of at least 1 frame.")
+
+
 def sequence_building(knobs: dict, seed: int, k: int) -> tuple[Scene, dict]:
     """The building of scene k (deterministic): (scene, the scene's own knobs, with its drawn style under
     ``"style"`` and its number of rooms under ``"rooms"``)."""

@@ -86,7 +86,7 @@ import torch
 import yaml
 from tqdm import tqdm
 
-from . import logger, provenance
+from . import logger, provenance, teacher_cache
 from .conf import merge_conf
 from .extract_global import names_tag
 from .render_image_net import RenderImageNet
@@ -102,6 +102,7 @@ BEST = "checkpoint_best.pt"
 LOG = "train_log.json"
 LOSS_PLOT = "train_losses.png"  # beside the log: its losses per epoch (plot_losses)
 GLOBAL_TEACHER = "global-teacher.npz"
+TEACHER_CACHE = "teacher-cache"  # the stage's teacher cache folder (cache.dir None); kept when a run starts over
 STAGES = {"pretrain": 0, "finetune": 1}
 
 default_conf = {
@@ -147,7 +148,11 @@ default_conf = {
         "num_threads": None,        # torch CPU threads (None: torch's default)
         "progress": True,           # tqdm bar
     },
-    "cache": {"max_frames": 256},
+    "cache": {
+        "max_frames": 256,          # frame records kept in memory (least recently used evicted)
+        "teacher": True,            # keep each frame's teacher outputs on disk (teacher_cache): computed once
+        "dir": None,                # where: None: the stage folder's teacher-cache/; else DIR/{pretrain,finetune}/
+    },
     "finetune": {
         "dataset_dir": None,        # InLoc-layout dataset root; None: no fine-tuning
         "init": None,               # checkpoint to start from (None: this run's pretraining, else from scratch)
@@ -381,9 +386,25 @@ def _stage_start(stage: str, conf: dict, ckpt_path: Path, resume: bool, init: Op
     return state, init_ckpt, arch
 
 
-def _stage_pairs(stage: str, conf: dict, stage_dir: Path, sc: dict, local_teacher, device: torch.device):
+def stage_teacher_cache(stage: str, conf: dict, stage_dir: Path, sc: dict, local_teacher, device: torch.device,
+                        overwrite: bool = False) -> Optional[teacher_cache.TeacherCache]:
+    """The stage's teacher cache (None if ``cache.teacher`` is off): in ``cache.dir``/{stage}, else the stage
+    folder's :data:`TEACHER_CACHE`, for the local teacher's outputs on the stage's frames (sc: its
+    :func:`_stage_conf`); one of another record is refused unless overwrite (:mod:`hloc_rendernet.teacher_cache`)."""
+    c = conf["cache"]
+    if not c["teacher"]:
+        return None
+    folder = Path(c["dir"]) / stage if c["dir"] else Path(stage_dir) / TEACHER_CACHE
+    root = conf["data"]["scannet_dir"] if stage == "pretrain" else conf["finetune"]["dataset_dir"]
+    record = teacher_cache.record(local_teacher, sc["image_size"], device, root)
+    return teacher_cache.TeacherCache(folder, record, device, overwrite)
+
+
+def _stage_pairs(stage: str, conf: dict, stage_dir: Path, sc: dict, local_teacher, device: torch.device,
+                 overwrite: bool = False):
     """(frames, source candidates {"train" | "val": {target: candidates}}, training targets, validation targets)
-    of a stage (sc: its :func:`_stage_conf`): the targets are the frames of each split with a neighbour."""
+    of a stage (sc: its :func:`_stage_conf`): the targets are the frames of each split with a neighbour. The
+    frames read and fill the stage's teacher cache (:func:`stage_teacher_cache`): close them at the end."""
     if stage == "pretrain":
         views, groups, orders, train_m, val_m, val_src = _scannet_frames(conf)
     else:
@@ -401,6 +422,7 @@ def _stage_pairs(stage: str, conf: dict, stage_dir: Path, sc: dict, local_teache
                          f"(min_cos {sc['min_cos']}, frame_window {sc['frame_window']}) among {len(frames)} frames")
     logger.info("%s: %d frames, %d training and %d validation targets with sources.", stage, len(frames),
                 len(train_targets), len(val_targets))
+    frames.disk = stage_teacher_cache(stage, conf, stage_dir, sc, local_teacher, device, overwrite)
     return frames, cand, train_targets, val_targets
 
 
@@ -430,8 +452,9 @@ def _stage_model(stage: str, conf: dict, descriptor_dim: int, local_teacher, gm:
 
 
 def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: torch.device, resume: bool,
-                init: Optional[Path] = None) -> Path:
-    """Run (or resume) one stage; returns its checkpoint_last.pt."""
+                init: Optional[Path] = None, overwrite: bool = False) -> Path:
+    """Run (or resume) one stage; returns its checkpoint_last.pt. overwrite: a teacher cache of another record is
+    replaced (else refused)."""
     stage_dir = Path(stage_dir)
     stage_dir.mkdir(parents=True, exist_ok=True)
     seed = int(conf["seed"])
@@ -443,122 +466,128 @@ def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: 
     seed_everything(seed + sid)
 
     # Frames and pairs.
-    frames, cand, train_targets, val_targets = _stage_pairs(stage, conf, stage_dir, sc, local_teacher, device)
+    frames, cand, train_targets, val_targets = _stage_pairs(stage, conf, stage_dir, sc, local_teacher, device,
+                                                            overwrite)
 
-    # Teachers and model.
-    gm = _global_model(conf, stage, stage_dir, frames, train_targets, seed, resumed=state is not None)
-    names["global_fitted_on"] = gm.fitted_on
-    n = frames.record(int(train_targets[0]))["dense"].shape[0]
-    render_image = arch == "render_image"
-    model = _stage_model(stage, conf, n, local_teacher, gm, state, init_ckpt, init, render_image)
-    model = model.to(device).train()
-    opt = torch.optim.Adam(_trainable(model), lr=float(sc["lr"]),
-                           weight_decay=float(conf["train"]["weight_decay"]))
-    use_amp = bool(conf["train"]["amp"]) and device.type == "cuda"
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    try:
+        # Teachers and model.
+        gm = _global_model(conf, stage, stage_dir, frames, train_targets, seed, resumed=state is not None)
+        names["global_fitted_on"] = gm.fitted_on
+        n = frames.record(int(train_targets[0]))["dense"].shape[0]
+        render_image = arch == "render_image"
+        model = _stage_model(stage, conf, n, local_teacher, gm, state, init_ckpt, init, render_image)
+        model = model.to(device).train()
+        opt = torch.optim.Adam(_trainable(model), lr=float(sc["lr"]),
+                               weight_decay=float(conf["train"]["weight_decay"]))
+        use_amp = bool(conf["train"]["amp"]) and device.type == "cuda"
+        scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
 
-    B = int(sc["batch_size"])
-    steps_per_epoch = max(1, math.ceil(int(sc["pairs_per_epoch"]) / B))
-    total = int(sc["epochs"]) * steps_per_epoch
-    step, log, sums, best = 0, {"stage": stage, "epochs": []}, {"n": 0}, float("inf")
-    if state is not None:
-        if state.get("optimizer") is not None:
-            opt.load_state_dict(state["optimizer"])
-        ex = state["extra"]
-        if ex.get("scaler") and use_amp:
-            scaler.load_state_dict(ex["scaler"])
-        step, log, sums, best = int(state["step"]), ex["log"], dict(ex["epoch_sums"]), float(ex["best_val"])
-        set_rng_state(ex["rng"])
-    log.update(steps_per_epoch=steps_per_epoch, total_steps=total, teachers=names,
-               train_targets=len(train_targets), val_targets=len(val_targets))
+        B = int(sc["batch_size"])
+        steps_per_epoch = max(1, math.ceil(int(sc["pairs_per_epoch"]) / B))
+        total = int(sc["epochs"]) * steps_per_epoch
+        step, log, sums, best = 0, {"stage": stage, "epochs": []}, {"n": 0}, float("inf")
+        if state is not None:
+            if state.get("optimizer") is not None:
+                opt.load_state_dict(state["optimizer"])
+            ex = state["extra"]
+            if ex.get("scaler") and use_amp:
+                scaler.load_state_dict(ex["scaler"])
+            step, log, sums, best = int(state["step"]), ex["log"], dict(ex["epoch_sums"]), float(ex["best_val"])
+            set_rng_state(ex["rng"])
+        log.update(steps_per_epoch=steps_per_epoch, total_steps=total, teachers=names,
+                   train_targets=len(train_targets), val_targets=len(val_targets))
 
-    # Fixed validation pairs.
-    vrng = np.random.default_rng([seed, sid, 10**6])
-    vt = val_targets if len(val_targets) else train_targets[:0]
-    vt = vt[vrng.permutation(len(vt))][: int(conf["train"]["val_pairs"])] if len(vt) else vt
-    val_pairs = [(int(t), sample_sources(vrng, cand["val"][int(t)], sc["num_sources"])) for t in vt]
+        # Fixed validation pairs.
+        vrng = np.random.default_rng([seed, sid, 10**6])
+        vt = val_targets if len(val_targets) else train_targets[:0]
+        vt = vt[vrng.permutation(len(vt))][: int(conf["train"]["val_pairs"])] if len(vt) else vt
+        val_pairs = [(int(t), sample_sources(vrng, cand["val"][int(t)], sc["num_sources"])) for t in vt]
 
-    def batch_of(epoch: int, b: int):
-        order_rng = np.random.default_rng([seed, sid, epoch])
-        reps = math.ceil(steps_per_epoch * B / len(train_targets))
-        order = np.concatenate([order_rng.permutation(train_targets) for _ in range(reps)])
-        tg = order[b * B:(b + 1) * B]
-        brng = np.random.default_rng([seed, sid, epoch, b])
-        return [int(t) for t in tg], [sample_sources(brng, cand["train"][int(t)], sc["num_sources"]) for t in tg]
+        def batch_of(epoch: int, b: int):
+            order_rng = np.random.default_rng([seed, sid, epoch])
+            reps = math.ceil(steps_per_epoch * B / len(train_targets))
+            order = np.concatenate([order_rng.permutation(train_targets) for _ in range(reps)])
+            tg = order[b * B:(b + 1) * B]
+            brng = np.random.default_rng([seed, sid, epoch, b])
+            return [int(t) for t in tg], [sample_sources(brng, cand["train"][int(t)], sc["num_sources"]) for t in tg]
 
-    def forward(batch):
-        return forward_losses(model, batch, conf, use_amp, local_teacher if render_image else None)
+        def forward(batch):
+            return forward_losses(model, batch, conf, use_amp, local_teacher if render_image else None)
 
-    @torch.no_grad()
-    def validate():
-        if not val_pairs:
-            return None
-        model.eval()
-        vs = {"n": 0}
-        for k in range(0, len(val_pairs), B):
-            chunk = val_pairs[k:k + B]
-            losses = forward(make_batch(frames, [t for t, _ in chunk], [s for _, s in chunk], conf["render"],
-                                        conf["loss"]["max_keypoints"]))
+        @torch.no_grad()
+        def validate():
+            if not val_pairs:
+                return None
+            model.eval()
+            vs = {"n": 0}
+            for k in range(0, len(val_pairs), B):
+                chunk = val_pairs[k:k + B]
+                losses = forward(make_batch(frames, [t for t, _ in chunk], [s for _, s in chunk], conf["render"],
+                                            conf["loss"]["max_keypoints"]))
+                for key, v in losses.items():
+                    vs[key] = vs.get(key, 0.0) + float(v) * len(chunk)
+                vs["n"] += len(chunk)
+            model.train()
+            return _mean(vs)
+
+        def checkpoint(path=ckpt_path):
+            extra = {"stage": stage, "log": log, "epoch_sums": sums, "best_val": best, "rng": rng_state(),
+                     "scaler": scaler.state_dict() if use_amp else None, "total_steps": total}
+            save_checkpoint(path, model, conf, names, opt, step, extra)
+
+        stop = conf["train"]["max_steps"]
+        stop = total if stop is None else min(total, int(stop))
+        bar = tqdm(total=total, initial=step, desc=stage, disable=not conf["train"]["progress"], dynamic_ncols=True)
+        t0 = time.time()
+        while step < stop:
+            epoch, b = divmod(step, steps_per_epoch)
+            targets, sources = batch_of(epoch, b)
+            batch = make_batch(frames, targets, sources, conf["render"], conf["loss"]["max_keypoints"])
+            losses = train_step(model, opt, scaler, batch, conf, use_amp, local_teacher if render_image else None)
+            step += 1
+            losses = {k: float(v.detach()) for k, v in losses.items()}
             for key, v in losses.items():
-                vs[key] = vs.get(key, 0.0) + float(v) * len(chunk)
-            vs["n"] += len(chunk)
-        model.train()
-        return _mean(vs)
-
-    def checkpoint(path=ckpt_path):
-        extra = {"stage": stage, "log": log, "epoch_sums": sums, "best_val": best, "rng": rng_state(),
-                 "scaler": scaler.state_dict() if use_amp else None, "total_steps": total}
-        save_checkpoint(path, model, conf, names, opt, step, extra)
-
-    stop = conf["train"]["max_steps"]
-    stop = total if stop is None else min(total, int(stop))
-    bar = tqdm(total=total, initial=step, desc=stage, disable=not conf["train"]["progress"], dynamic_ncols=True)
-    t0 = time.time()
-    while step < stop:
-        epoch, b = divmod(step, steps_per_epoch)
-        targets, sources = batch_of(epoch, b)
-        batch = make_batch(frames, targets, sources, conf["render"], conf["loss"]["max_keypoints"])
-        losses = train_step(model, opt, scaler, batch, conf, use_amp, local_teacher if render_image else None)
-        step += 1
-        losses = {k: float(v.detach()) for k, v in losses.items()}
-        for key, v in losses.items():
-            sums[key] = sums.get(key, 0.0) + v
-        sums["n"] += 1
-        bar.update(1)
-        if render_image:
-            bar.set_postfix(loss=f"{losses['total']:.4f}", l1=f"{losses['image']:.4f}",
-                            **({"feat": f"{losses['feature']:.4f}"} if "feature" in losses else {}))
-        else:
-            bar.set_postfix(loss=f"{losses['total']:.4f}", glob=f"{losses['global']:.4f}",
-                            local=f"{losses['local']:.4f}")
-        if step % steps_per_epoch == 0:  # end of an epoch
-            val = validate()
-            entry = {"epoch": epoch, "step": step, **{f"train_{k}": v for k, v in _mean(sums).items()},
-                     **({f"val_{k}": v for k, v in val.items()} if val else {}),
-                     "seconds": time.time() - t0}
-            log["epochs"].append(entry)
-            logger.info("%s epoch %d: %s", stage, epoch,
-                        ", ".join(f"{k} {v:.4f}" for k, v in entry.items() if k.startswith(("train_", "val_"))))
-            sums = {"n": 0}
-            if val is not None and val["total"] < best:
-                best = val["total"]
-                checkpoint(stage_dir / BEST)
+                sums[key] = sums.get(key, 0.0) + v
+            sums["n"] += 1
+            bar.update(1)
+            if render_image:
+                bar.set_postfix(loss=f"{losses['total']:.4f}", l1=f"{losses['image']:.4f}",
+                                **({"feat": f"{losses['feature']:.4f}"} if "feature" in losses else {}))
+            else:
+                bar.set_postfix(loss=f"{losses['total']:.4f}", glob=f"{losses['global']:.4f}",
+                                local=f"{losses['local']:.4f}")
+            if step % steps_per_epoch == 0:  # end of an epoch
+                val = validate()
+                entry = {"epoch": epoch, "step": step, **{f"train_{k}": v for k, v in _mean(sums).items()},
+                         **({f"val_{k}": v for k, v in val.items()} if val else {}),
+                         "seconds": time.time() - t0}
+                log["epochs"].append(entry)
+                logger.info("%s epoch %d: %s", stage, epoch,
+                            ", ".join(f"{k} {v:.4f}" for k, v in entry.items() if k.startswith(("train_", "val_"))))
+                sums = {"n": 0}
+                if val is not None and val["total"] < best:
+                    best = val["total"]
+                    checkpoint(stage_dir / BEST)
+                checkpoint()
+                _write_log(stage_dir / LOG, log)
+            elif step % int(conf["train"]["checkpoint_every"]) == 0 or step == stop:
+                checkpoint()
+        bar.close()
+        if not ckpt_path.exists() or (state is not None and step == int(state["step"])):
             checkpoint()
-            _write_log(stage_dir / LOG, log)
-        elif step % int(conf["train"]["checkpoint_every"]) == 0 or step == stop:
-            checkpoint()
-    bar.close()
-    if not ckpt_path.exists() or (state is not None and step == int(state["step"])):
-        checkpoint()
-    _write_log(stage_dir / LOG, log)
-    return ckpt_path
+        _write_log(stage_dir / LOG, log)
+        return ckpt_path
+    finally:
+        frames.close()  # the frames computed since the teacher cache's last write are written
 
 
 # conf keys that do not change what the steps compute: a run may be resumed with other values of these
 RESUME_FREE = (("train", "max_steps"), ("train", "num_threads"), ("train", "progress"), ("train", "checkpoint_every"),
-               ("cache", "max_frames"))
+               ("cache", "max_frames"), ("cache", "teacher"), ("cache", "dir"))
 RUN_CONF = "train_conf.yaml"
-RUN_FILES = (CHECKPOINT, BEST, LOG, LOSS_PLOT, GLOBAL_TEACHER)  # what a stage writes into its folder
+# what a stage writes into its folder, deleted when a run starts over; and its TEACHER_CACHE folder, which is not:
+# it holds the teachers' outputs, checked against its own record (teacher_cache) when a stage opens it
+RUN_FILES = (CHECKPOINT, BEST, LOG, LOSS_PLOT, GLOBAL_TEACHER)
 
 
 def run_record(conf: dict) -> dict:
@@ -645,7 +674,7 @@ def main(conf: dict, output_dir, resume: bool = False, finetune_dir=None, overwr
     last = Path(conf["finetune"]["init"]) if conf["finetune"]["init"] else None
     for stage in stages:
         init = last if stage == "finetune" else None
-        last = train_stage(stage, conf, output_dir / stage, local_teacher, device, resume, init)
+        last = train_stage(stage, conf, output_dir / stage, local_teacher, device, resume, init, overwrite)
     return last
 
 

@@ -16,7 +16,10 @@ follows it, so I_p and its mask are resized to that size (8h x 8w) before Render
 
 Caching. Each frame's resized image, XYZ, XFeat outputs and global teacher descriptor live in an LRU of
 ``cache.max_frames`` frames (about 1.5 MB a frame at 320 x 240 plus the renderer's per-view cache), so memory
-stays bounded whatever the dataset size; evicted frames are recomputed.
+stays bounded whatever the dataset size. With a teacher cache (:class:`~hloc_rendernet.teacher_cache.TeacherCache`,
+``cache.teacher``) the arrays a record is built from are kept on disk too: a frame is computed once, and an evicted
+frame, or a frame of a later run, is loaded; without it an evicted frame is recomputed. Loaded or computed, a
+record is built from the same arrays by the same code (:meth:`FrameSet.frame_arrays`, :meth:`FrameSet.record`).
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from .extract_features import read_image
 from .geometry import scale_camera
 from .render import SourceView, render_batch, select_sources
 from .rendernet import network_inputs
+from .teacher_cache import TeacherCache, global_model_id, view_check
 from .teachers.global_descriptors import GlobalModel
 from .train_losses import default_conf as default_loss_conf
 
@@ -52,16 +56,19 @@ class FrameSet:
     ``record(i)`` -> dict: ``source`` (:class:`SourceView` of the resized frame with XFeat's raw dense map and
     keypoints, on ``device``), ``dense`` (n, h, w) the local teacher's map, ``global`` (m,) the global
     teacher's descriptor (once :meth:`set_global_model` was called), ``camera``, ``cam_from_world``.
-    At most ``max_cached`` records are kept (least recently used evicted).
+    At most ``max_cached`` records are kept (least recently used evicted). ``disk``: a teacher cache the arrays
+    of the records are loaded from and written to (:meth:`close` writes what is new); None: computed each time.
     """
 
     def __init__(self, views: Sequence, groups: Sequence[int], orders: Sequence[int], image_size, local_teacher,
-                 device, max_cached: int = 256):
+                 device, max_cached: int = 256, disk: Optional[TeacherCache] = None):
         self.views, self.groups, self.orders = list(views), np.asarray(groups), np.asarray(orders)
         self.size = (int(image_size[0]), int(image_size[1]))
         self.teacher, self.device = local_teacher, torch.device(device)
         self.max_cached = max(int(max_cached), 1)
         self.global_model: Optional[GlobalModel] = None
+        self.disk = disk
+        self._global_id: Optional[str] = None
         self._cache: OrderedDict = OrderedDict()
         self.poses = np.stack([np.asarray(v.cam_from_world, np.float64) for v in self.views]) if self.views \
             else np.zeros((0, 4, 4))
@@ -95,34 +102,69 @@ class FrameSet:
 
     def set_global_model(self, model: GlobalModel):
         self.global_model = model
-        for rec in self._cache.values():
-            rec["global"] = self._global_descriptor(rec["_input"])
+        self._global_id = global_model_id(model) if self.disk is not None else None
+        for i, rec in self._cache.items():
+            rec["global"] = self._global_descriptor(rec["_input"], self.views[i].name)
 
-    def _global_descriptor(self, x):
-        return torch.from_numpy(self.global_model([x])[0]).to(self.device)
+    def _global_descriptor(self, x, name: str):
+        desc = None
+        if self.disk is not None:
+            desc = self.disk.get_global(self._global_id, name, self.global_model.dim)
+        if desc is None:
+            desc = self.global_model([x])[0]
+            if self.disk is not None:
+                self.disk.put_global(self._global_id, name, desc, self.global_model.kind)
+        return torch.from_numpy(desc).to(self.device)
+
+    def frame_arrays(self, i: int) -> dict:
+        """The arrays view i's record is built from, numpy on the CPU: ``image`` (H, W, 3) uint8 resized, ``xyz``
+        (H, W, 3) float32, and the local teacher's outputs on the image as it returns them, ``keypoints`` (N, 2),
+        ``scores`` (N,), ``descriptors`` (n, N), ``dense`` (n, h, w); loaded from the teacher cache, else computed
+        (and added to it)."""
+        view = self.views[i]
+        check = view_check(view, self.size) if self.disk is not None else None
+        if check is not None:
+            arrays = self.disk.get(view.name, check)
+            if arrays is not None:
+                return arrays
+        image, pred = self.teacher_outputs(i)
+        W, H = self.size
+        xyz = np.asarray(view.world_xyz(), np.float32)
+        if xyz.shape[:2] != (H, W):
+            xyz = resize_nearest(xyz, W, H)
+        arrays = {"image": image, "xyz": xyz, **{k: pred[p][0].cpu().numpy() for k, p in (
+            ("keypoints", "keypoints"), ("scores", "scores"), ("descriptors", "descriptors"),
+            ("dense", "dense_descriptors"))}}
+        if check is not None:
+            self.disk.put(view.name, arrays, check)
+        return arrays
 
     def record(self, i: int) -> dict:
         i = int(i)
         if i in self._cache:
             self._cache.move_to_end(i)
             return self._cache[i]
-        image, pred = self.teacher_outputs(i)
+        arrays = self.frame_arrays(i)
         view = self.views[i]
         camera = self.camera(i)
-        W, H = self.size
-        xyz = np.asarray(view.world_xyz(), np.float32)
-        if xyz.shape[:2] != (H, W):
-            xyz = resize_nearest(xyz, W, H)
-        src = SourceView.from_arrays(image, xyz, camera, view.cam_from_world, pred, name=view.name,
-                                     device=self.device)
+        pred = {k: torch.from_numpy(arrays[a])[None].to(self.device) for k, a in (
+            ("keypoints", "keypoints"), ("scores", "scores"), ("descriptors", "descriptors"),
+            ("dense_descriptors", "dense"))}  # the teacher's outputs, as it returned them
+        src = SourceView.from_arrays(arrays["image"], arrays["xyz"], camera, view.cam_from_world, pred,
+                                     name=view.name, device=self.device)
         x = self.global_input(pred)
         rec = {"source": src, "dense": pred["dense_descriptors"][0].float(), "camera": camera,
                "cam_from_world": np.asarray(view.cam_from_world, np.float64), "_input": x,
-               "global": None if self.global_model is None else self._global_descriptor(x)}
+               "global": None if self.global_model is None else self._global_descriptor(x, view.name)}
         self._cache[i] = rec
         while len(self._cache) > self.max_cached:
             self._cache.popitem(last=False)
         return rec
+
+    def close(self):
+        """Write the frames computed since the last write to the teacher cache (if any) and close it."""
+        if self.disk is not None:
+            self.disk.close()
 
 
 def neighbour_candidates(frames: FrameSet, i: int, allowed: np.ndarray, window: Optional[int],

@@ -16,26 +16,43 @@ on CUDA, ``bf16`` autocasts to bfloat16 (GradScaler off), ``off`` is float32; on
 
     python -m bench.bench_train [--conf confs/train_paper.yaml] [--steps 50] [--warmup 3] [--batch_size B]
         [--image_size W H] [--amp fp16|bf16|off] [--device cuda|cpu] [--threads T] [--json FILE]
+
+``--loop DATA`` times the training loop itself instead (:func:`loop`): :func:`hloc_rendernet.train.main` on a
+dataset of the synthetic generator's layout (DATA/scannet for pretraining, DATA's database for fine-tuning), the
+first epoch of each stage, with the real frames, renders and teachers, in three settings per round, interleaved:
+without the teacher cache (``cache.teacher: false``, the frames computed in memory), with an empty one (cold:
+the first run) and with the one that run filled (warm: a second run). It reports each stage's wall time, the first
+epoch's steps / s (validation included, from the stage's log), the time spent getting frames (computed or loaded),
+and whether the three settings trained the same parameters (they must, bit for bit). ``--repeats`` counts how
+often a training pair (target, sources) repeats over a stage's steps (:func:`pair_repeats`).
+
+    python -m bench.bench_train --loop DATA [--conf confs/train_cpu.yaml] [--rounds 2] [--stages pretrain finetune]
+        [--work DIR] [--threads T] [--repeats] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
+import shutil
+import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hloc_rendernet import provenance, train
+from hloc_rendernet import provenance, train, train_data
 from hloc_rendernet.teachers import get_model
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 from hloc_rendernet.teachers.xfeat import network_size
 
 PAPER_CONF = Path(__file__).resolve().parents[1] / "confs" / "train_paper.yaml"
+CPU_CONF = PAPER_CONF.with_name("train_cpu.yaml")
 AMP = {"fp16": torch.float16, "bf16": torch.bfloat16}
 
 
@@ -184,6 +201,210 @@ def main(conf_path: Path = PAPER_CONF, steps: int = 50, warmup: int = 3, batch_s
     return result
 
 
+# ---------------------------------------------------------------------------------------------
+# The training loop on a dataset, with and without the teacher cache
+
+
+def dataset_conf(data: Path, conf_path: Path = CPU_CONF, stages=("pretrain", "finetune"), work: Path | None = None,
+                 one_epoch: bool = True) -> dict:
+    """The training conf of ``conf_path`` on the dataset ``data`` (DATA/scannet, DATA's database) for ``stages``,
+    (one_epoch: the first epoch of each), no progress bar; the cutout poses cached in ``work``/poses."""
+    conf = train.load_conf(conf_path)
+    data = Path(data)
+    conf["data"].update(scannet_dir=str(data / "scannet") if "pretrain" in stages else None, synthetic=None)
+    conf["finetune"]["dataset_dir"] = str(data) if "finetune" in stages else None
+    if work is not None:
+        conf["finetune"]["pose_cache_dir"] = str(Path(work) / "poses")
+    conf["train"]["progress"] = False
+    if one_epoch:
+        conf["train"]["epochs"] = conf["finetune"]["epochs"] = 1
+    return conf
+
+
+def pair_repeats(conf: dict) -> dict:
+    """{stage: counts} of the training pairs over all the conf's steps of each stage: ``pairs``, ``exact_repeats``
+    (a (target, sources) pair drawn before, sources in the same order: a render that could be reused bit for bit),
+    ``set_repeats`` (the same sources in any order), ``source_sets`` (how many source sets the targets have),
+    ``val_pairs`` and ``val_renders`` (the fixed validation pairs are rendered at every epoch's end)."""
+    import math
+    conf = train.load_conf(conf)
+    conf["cache"]["teacher"] = False
+    lconf = {**conf["teachers"]["local"], "dense": True, "normalize_dense": False}
+    teacher = get_model(lconf["name"])(lconf).eval()
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for stage, on in (("pretrain", conf["data"]["scannet_dir"]), ("finetune", conf["finetune"]["dataset_dir"])):
+            if not on:
+                continue
+            sc = train._stage_conf(conf, stage)
+            _, cand, tt, vt = train._stage_pairs(stage, conf, Path(tmp) / stage, sc, teacher, torch.device("cpu"))
+            B, sid = int(sc["batch_size"]), train.STAGES[stage]
+            spe = max(1, math.ceil(int(sc["pairs_per_epoch"]) / B))
+            pairs = []
+            for step in range(int(sc["epochs"]) * spe):
+                tg, ss = train.batch_pairs(int(conf["seed"]), sid, *divmod(step, spe), B, spe, tt, cand["train"],
+                                           sc["num_sources"])
+                pairs += [(t, tuple(s)) for t, s in zip(tg, ss)]
+            val = min(len(vt), int(conf["train"]["val_pairs"]))
+            out[stage] = {"pairs": len(pairs), "exact_repeats": len(pairs) - len(Counter(pairs)),
+                          "set_repeats": len(pairs) - len(Counter((t, frozenset(s)) for t, s in pairs)),
+                          "targets": len(tt), "source_sets": sum(math.comb(len(cand["train"][int(t)]), min(
+                              int(sc["num_sources"]), len(cand["train"][int(t)]))) for t in tt),
+                          "val_pairs": val, "val_renders": val * int(sc["epochs"]), "epochs": int(sc["epochs"])}
+    return out
+
+
+def _params_sha(path: Path) -> str:
+    """sha256 of a checkpoint's model tensors (names, dtypes, shapes, bytes)."""
+    h = hashlib.sha256()
+    for k, v in sorted(torch.load(path, weights_only=True)["model"].items()):
+        v = v.contiguous()
+        h.update(f"{k}:{v.dtype}:{tuple(v.shape)};".encode() + v.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+class _Timers:
+    """Time spent in FrameSet.frame_arrays (getting frames), make_batch and train_step while installed."""
+
+    def __init__(self):
+        self.t = {"frames_s": 0.0, "make_batch_s": 0.0, "train_step_s": 0.0}
+        self.n = {"frames": 0, "steps": 0}
+
+    def wrap(self, owner, name: str, key: str, count: str | None = None):
+        fn = getattr(owner, name)
+
+        def timed(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.t[key] += time.perf_counter() - t
+                if count:
+                    self.n[count] += 1
+        setattr(owner, name, timed)
+        return fn
+
+
+SETTINGS = ("no cache", "cold", "warm")
+
+
+def loop(data: Path, conf_path: Path = CPU_CONF, rounds: int = 2, stages=("pretrain", "finetune"),
+         work: Path | None = None, threads: int | None = None, repeats: bool = False,
+         json_path: Path | None = None) -> dict:
+    """Time the first epoch of each stage of ``train.main`` on ``data`` in the three :data:`SETTINGS`, ``rounds``
+    times interleaved; returns (and writes to json_path) the rows, the ratios to "no cache" within each round and,
+    with ``repeats``, :func:`pair_repeats` of the conf (all its epochs)."""
+    report = provenance.report_record(json_path, "bench_train")
+    if threads:
+        torch.set_num_threads(int(threads))
+    own = work is None
+    work = Path(tempfile.mkdtemp(prefix="bench_train-")) if own else Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    conf = dataset_conf(data, conf_path, stages, work)
+    if conf["finetune"]["dataset_dir"]:
+        train._inloc_frames(conf, work)  # the cutout poses, recovered once before anything is timed
+    rows = []
+    try:
+        rep = pair_repeats(dataset_conf(data, conf_path, stages, work, one_epoch=False)) if repeats else None
+        warm_up = json.loads(json.dumps(conf))  # one untimed step of each stage first (imports, allocator, files)
+        warm_up["train"]["max_steps"], warm_up["cache"]["teacher"] = 1, False
+        train.main(warm_up, work / "warm-up")
+        shutil.rmtree(work / "warm-up")
+        for r in range(rounds):
+            cache = work / f"cache-{r}"
+            shutil.rmtree(cache, ignore_errors=True)
+            for setting in SETTINGS:
+                c = json.loads(json.dumps(conf))
+                c["cache"].update(teacher=setting != "no cache", dir=str(cache))
+                out = work / f"run-{r}-{setting.replace(' ', '-')}"
+                shutil.rmtree(out, ignore_errors=True)
+                rows += _timed_run(c, out, r, setting)
+                shutil.rmtree(out)
+            shutil.rmtree(cache, ignore_errors=True)
+    finally:
+        if own:
+            shutil.rmtree(work, ignore_errors=True)
+    ratios = []
+    for r in range(rounds):
+        for stage in stages:
+            got = {row["setting"]: row for row in rows if row["round"] == r and row["stage"] == stage}
+            base = got["no cache"]
+            for setting in SETTINGS[1:]:
+                ratios.append({"round": r, "stage": stage, "setting": setting,
+                               "steps_per_s_ratio": got[setting]["steps_per_s"] / base["steps_per_s"],
+                               "stage_s_ratio": got[setting]["stage_s"] / base["stage_s"],
+                               "same_parameters": got[setting]["params_sha256"] == base["params_sha256"]})
+    result = {"data": str(data), "conf": str(conf_path), "threads": torch.get_num_threads(), "cpus": os.cpu_count(),
+              "torch": torch.__version__, "rows": rows, "ratios": ratios,
+              "repeats": rep}
+    print(loop_table(result))
+    if json_path is not None:
+        provenance.write_text(Path(json_path), json.dumps(result, indent=1), report)
+    return result
+
+
+def _timed_run(conf: dict, out: Path, r: int, setting: str) -> list[dict]:
+    timers = _Timers()
+    stage_times = {}
+    originals = {}
+    originals["frame_arrays"] = timers.wrap(train_data.FrameSet, "frame_arrays", "frames_s", "frames")
+    originals["make_batch"] = timers.wrap(train, "make_batch", "make_batch_s")
+    originals["train_step"] = timers.wrap(train, "train_step", "train_step_s", "steps")
+    train_stage = train.train_stage
+    snapshots = {}
+
+    def staged(stage, *args, **kwargs):
+        before = (dict(timers.t), dict(timers.n))
+        t = time.perf_counter()
+        try:
+            return train_stage(stage, *args, **kwargs)
+        finally:
+            stage_times[stage] = time.perf_counter() - t
+            snapshots[stage] = ({k: timers.t[k] - before[0][k] for k in timers.t},
+                                {k: timers.n[k] - before[1][k] for k in timers.n})
+    train.train_stage = staged
+    try:
+        train.main(conf, out)
+    finally:
+        train.train_stage = train_stage
+        train_data.FrameSet.frame_arrays = originals["frame_arrays"]
+        train.make_batch, train.train_step = originals["make_batch"], originals["train_step"]
+    rows = []
+    for stage, seconds in stage_times.items():
+        log = json.loads((out / stage / train.LOG).read_text())
+        t, n = snapshots[stage]
+        epoch = log["epochs"][0]
+        rows.append({"round": r, "setting": setting, "stage": stage, "stage_s": seconds,
+                     "epoch_s": epoch["seconds"], "steps": epoch["step"],
+                     "steps_per_s": epoch["step"] / epoch["seconds"], **t, "frames": n["frames"],
+                     "params_sha256": _params_sha(out / stage / train.CHECKPOINT)})
+        print(f"round {r}, {setting}, {stage}: {rows[-1]['steps_per_s']:.3f} steps/s over the first epoch, stage "
+              f"{seconds:.1f} s, frames {t['frames_s']:.1f} s", flush=True)
+    return rows
+
+
+def loop_table(result: dict) -> str:
+    """A markdown table of :func:`loop`'s result: per stage and setting, the medians over the rounds (the ratios
+    are to "no cache" within each round)."""
+    def med(key, xs):
+        return float(np.median([x[key] for x in xs])) if xs else float("nan")
+
+    lines = ["| stage | setting | steps / s (first epoch) | x no cache | stage s | x no cache | frames s | "
+             "same parameters |", "|---|---|---|---|---|---|---|---|"]
+    rows, ratios = result["rows"], result["ratios"]
+    for stage in dict.fromkeys(row["stage"] for row in rows):
+        for setting in SETTINGS:
+            mine = [row for row in rows if row["stage"] == stage and row["setting"] == setting]
+            rat = [x for x in ratios if x["stage"] == stage and x["setting"] == setting]
+            steps_x, stage_x, same = "", "", ""
+            if rat:
+                steps_x, stage_x = f"{med('steps_per_s_ratio', rat):.2f}", f"{med('stage_s_ratio', rat):.2f}"
+                same = "yes" if all(x["same_parameters"] for x in rat) else "NO"
+            lines.append(f"| {stage} | {setting} | {med('steps_per_s', mine):.3f} | {steps_x} | "
+                         f"{med('stage_s', mine):.1f} | {stage_x} | {med('frames_s', mine):.1f} | {same} |")
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--conf", type=Path, default=PAPER_CONF, help="training conf (default confs/train_paper.yaml)")
@@ -198,6 +419,16 @@ if __name__ == "__main__":
     parser.add_argument("--distinct", type=int, default=8, help="distinct images in the synthetic batch")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="write the result here")
+    parser.add_argument("--loop", type=Path, metavar="DATA", help="time train.main's loop on this dataset instead, "
+                        "without / with a cold / with a warm teacher cache (default conf: confs/train_cpu.yaml)")
+    parser.add_argument("--rounds", type=int, default=2, help="--loop: interleaved rounds")
+    parser.add_argument("--stages", nargs="+", default=["pretrain", "finetune"], choices=["pretrain", "finetune"])
+    parser.add_argument("--work", type=Path, help="--loop: folder for the runs and caches (default: a temporary one)")
+    parser.add_argument("--repeats", action="store_true", help="--loop: also count the repeated training pairs")
     args = parser.parse_args()
-    main(args.conf, args.steps, args.warmup, args.batch_size, args.image_size, args.amp, args.device, args.threads,
-         args.distinct, args.seed, args.json)
+    if args.loop is not None:
+        loop(args.loop, args.conf if args.conf != PAPER_CONF else CPU_CONF, args.rounds, tuple(args.stages),
+             args.work, args.threads, args.repeats, args.json)
+    else:
+        main(args.conf, args.steps, args.warmup, args.batch_size, args.image_size, args.amp, args.device,
+             args.threads, args.distinct, args.seed, args.json)

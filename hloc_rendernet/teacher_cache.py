@@ -96,6 +96,11 @@ def record(teacher, image_size, device, dataset_root) -> dict:
     return provenance.make_record(STEP, conf, inputs)
 
 
+def record_key(record: dict) -> str:
+    """12 hex digits of the sha256 of a cache record's conf and inputs (what two records are compared on)."""
+    return provenance.sha256_of({"conf": record["conf"], "inputs": record["inputs"]})[:12]
+
+
 def environment(device) -> dict:
     """What may move the teacher's outputs by float rounding without changing the record (compared to warn)."""
     import kornia

@@ -50,6 +50,13 @@ model files it names). A run folder of another record is refused, resumed or sta
 (``--overwrite``), which deletes the run's checkpoints, logs and fitted teacher and starts it over; a folder
 with checkpoints but no record of ours is never touched. The same record: resumed (``--resume``) or started over.
 
+Teacher cache. Each stage keeps its frames' teacher outputs (and resized images and XYZ) on disk, computed once:
+in the stage folder's ``teacher-cache/`` (``cache.dir``: in ``DIR/{stage}-{hash}/``, shared by the runs of the same
+frames and teacher), checked against its own record when the stage starts (:mod:`hloc_rendernet.teacher_cache`);
+a resumed or rerun stage, or another run sharing it, loads them instead of running the teacher. It is kept when a
+run starts over (what it holds does not depend on the training conf) and the steps are bit-identical with or
+without it (``cache.teacher: false``: computed in memory each run, as before).
+
 Devices. CUDA when available (``train.device: auto``), with mixed precision (``torch.autocast`` float16 +
 ``GradScaler``) when ``train.amp``; CPU otherwise (float32). Rendering runs on the same device.
 
@@ -151,7 +158,8 @@ default_conf = {
     "cache": {
         "max_frames": 256,          # frame records kept in memory (least recently used evicted)
         "teacher": True,            # keep each frame's teacher outputs on disk (teacher_cache): computed once
-        "dir": None,                # where: None: the stage folder's teacher-cache/; else DIR/{pretrain,finetune}/
+        "dir": None,                # where: None: the stage folder's teacher-cache/; else DIR/{stage}-{its record's
+                                    #   hash}/, so that runs of the same frames and teacher share it
     },
     "finetune": {
         "dataset_dir": None,        # InLoc-layout dataset root; None: no fine-tuning
@@ -388,15 +396,19 @@ def _stage_start(stage: str, conf: dict, ckpt_path: Path, resume: bool, init: Op
 
 def stage_teacher_cache(stage: str, conf: dict, stage_dir: Path, sc: dict, local_teacher, device: torch.device,
                         overwrite: bool = False) -> Optional[teacher_cache.TeacherCache]:
-    """The stage's teacher cache (None if ``cache.teacher`` is off): in ``cache.dir``/{stage}, else the stage
-    folder's :data:`TEACHER_CACHE`, for the local teacher's outputs on the stage's frames (sc: its
-    :func:`_stage_conf`); one of another record is refused unless overwrite (:mod:`hloc_rendernet.teacher_cache`)."""
+    """The stage's teacher cache (None if ``cache.teacher`` is off) of the local teacher's outputs on the stage's
+    frames (sc: its :func:`_stage_conf`): the stage folder's :data:`TEACHER_CACHE`, or with ``cache.dir`` the
+    folder ``{stage}-{12 hex digits}`` there, named by the hash of the cache's record, so that the runs that share
+    cache.dir share the caches of the same frames and teacher, and never meet another's. A cache folder holding
+    another record is refused unless overwrite (:mod:`hloc_rendernet.teacher_cache`)."""
     c = conf["cache"]
     if not c["teacher"]:
         return None
-    folder = Path(c["dir"]) / stage if c["dir"] else Path(stage_dir) / TEACHER_CACHE
     root = conf["data"]["scannet_dir"] if stage == "pretrain" else conf["finetune"]["dataset_dir"]
     record = teacher_cache.record(local_teacher, sc["image_size"], device, root)
+    folder = Path(stage_dir) / TEACHER_CACHE
+    if c["dir"]:
+        folder = Path(c["dir"]) / f"{stage}-{teacher_cache.record_key(record)}"
     return teacher_cache.TeacherCache(folder, record, device, overwrite)
 
 
@@ -449,6 +461,19 @@ def _stage_model(stage: str, conf: dict, descriptor_dim: int, local_teacher, gm:
         if not render_image:
             init_heads(conf, model, local_teacher, gm)
     return model
+
+
+def batch_pairs(seed: int, sid: int, epoch: int, b: int, B: int, steps_per_epoch: int, train_targets: np.ndarray,
+                candidates: dict, num_sources: int) -> tuple[list[int], list[list[int]]]:
+    """(targets, sources of each) of batch b of an epoch of stage sid: the epoch's order of the training targets
+    (a seeded permutation, repeated to fill the epoch's steps_per_epoch batches of B), the sources drawn by a
+    generator of (seed, sid, epoch, b) alone, so that a batch does not depend on what ran before it."""
+    order_rng = np.random.default_rng([seed, sid, epoch])
+    reps = math.ceil(steps_per_epoch * B / len(train_targets))
+    order = np.concatenate([order_rng.permutation(train_targets) for _ in range(reps)])
+    tg = order[b * B:(b + 1) * B]
+    brng = np.random.default_rng([seed, sid, epoch, b])
+    return [int(t) for t in tg], [sample_sources(brng, candidates[int(t)], num_sources) for t in tg]
 
 
 def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: torch.device, resume: bool,
@@ -504,12 +529,7 @@ def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: 
         val_pairs = [(int(t), sample_sources(vrng, cand["val"][int(t)], sc["num_sources"])) for t in vt]
 
         def batch_of(epoch: int, b: int):
-            order_rng = np.random.default_rng([seed, sid, epoch])
-            reps = math.ceil(steps_per_epoch * B / len(train_targets))
-            order = np.concatenate([order_rng.permutation(train_targets) for _ in range(reps)])
-            tg = order[b * B:(b + 1) * B]
-            brng = np.random.default_rng([seed, sid, epoch, b])
-            return [int(t) for t in tg], [sample_sources(brng, cand["train"][int(t)], sc["num_sources"]) for t in tg]
+            return batch_pairs(seed, sid, epoch, b, B, steps_per_epoch, train_targets, cand["train"], sc["num_sources"])
 
         def forward(batch):
             return forward_losses(model, batch, conf, use_amp, local_teacher if render_image else None)

@@ -18,7 +18,9 @@ only), ``finetune`` (then fine-tuned on the database cutouts), ``render_image`` 
 fine-tuned by the same script). The global teacher of training is the database's own fitted model (the VLAD
 codebook and whitening that extract_global learned on the database), so that RenderNet_G of every checkpoint
 outputs descriptors in the space of the real database's; fitting the teacher on database *images* is not
-training RenderNet on them, and the ``w/o finetune`` network never saw a database cutout as a target.
+training RenderNet on them, and the ``w/o finetune`` network never saw a database cutout as a target. The
+training runs share one teacher cache (``OUTPUTS/teacher-cache``, train's ``cache.dir``): the second run loads the
+frames' teacher outputs the first one computed (:mod:`hloc_rendernet.teacher_cache`).
 """
 
 from __future__ import annotations
@@ -107,6 +109,9 @@ DEMO_ROWS = ("Baseline", "Baseline (per-view hypotheses)", "VA (RenderNet)", "VA
 # where train_checkpoints trains each network in OUTPUTS: {checkpoint key: (run folder, stage)}
 TRAINED = {"pretrain": ("train-rendernet", "pretrain"), "finetune": ("train-rendernet", "finetune"),
            "render_image": ("train-render-image", "finetune")}
+# the training runs' shared teacher cache in OUTPUTS (train's cache.dir): RenderNet's and RenderImageNet's runs
+# train on the same frames with the same teacher, so the second one loads the teacher outputs the first computed
+TEACHER_CACHE = "teacher-cache"
 TRAIN_CONF = Path(__file__).resolve().parents[1] / "confs" / "train_cpu.yaml"
 RENDER_IMAGE_CONF = TRAIN_CONF.with_name("train_render_image_cpu.yaml")
 
@@ -323,17 +328,20 @@ def train_checkpoints(dataset_dir: Path, outputs: Path, global_model: Path, over
     out = {}
     if {"pretrain", "finetune"} & set(which):
         conf = train_conf(dataset_dir, global_model, overrides)
-        _train(conf, outputs / TRAINED["finetune"][0], overwrite)
+        _train(conf, outputs / TRAINED["finetune"][0], overwrite, outputs / TEACHER_CACHE)
         out.update({k: trained_checkpoint(outputs, k) for k in ("pretrain", "finetune")})
     if "render_image" in which:
         conf = train_conf(dataset_dir, global_model, overrides, render_image_overrides, base=RENDER_IMAGE_CONF)
-        _train(conf, outputs / TRAINED["render_image"][0], overwrite)
+        _train(conf, outputs / TRAINED["render_image"][0], overwrite, outputs / TEACHER_CACHE)
         out["render_image"] = trained_checkpoint(outputs, "render_image")
     return out
 
 
-def _train(conf: dict, run_dir: Path, overwrite: bool = False):
-    """Train, or resume an earlier run in run_dir (a finished one is then only reloaded)."""
+def _train(conf: dict, run_dir: Path, overwrite: bool = False, cache_dir: Path | None = None):
+    """Train, or resume an earlier run in run_dir (a finished one is then only reloaded); the teacher cache in
+    cache_dir unless the conf names another (``cache.dir``: the same steps wherever it is)."""
+    if cache_dir is not None and not conf["cache"]["dir"]:
+        conf = {**conf, "cache": {**conf["cache"], "dir": str(cache_dir)}}
     train.main(conf, run_dir, resume=(run_dir / "pretrain" / train.CHECKPOINT).exists(), overwrite=overwrite)
 
 

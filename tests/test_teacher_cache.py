@@ -110,7 +110,7 @@ def test_training_with_the_teacher_cache_is_bit_identical_and_a_second_run_skips
     computed = len(calls)
     shared = tmp_path / "shared-cache"
     cold = _params(run("cold", dir=str(shared)))
-    assert len(calls) == computed and list((shared / "pretrain").glob(C.SHARD_GLOB))
+    assert len(calls) == computed and len(list(shared.glob(f"pretrain-*/{C.SHARD_GLOB}"))) == 1
     warm = _params(run("warm", dir=str(shared)))  # another run folder, the same cache
     assert calls == []
     # the default place, the stage folder: interrupted after one step, then resumed
@@ -140,18 +140,25 @@ def test_a_cache_of_another_record_is_refused_with_the_shard_and_the_difference(
     with pytest.raises(ProvenanceError, match="inputs.dataset.root"):
         C.TeacherCache(folder, C.record(teacher, (160, 120), "cpu", tmp_path), "cpu")
     assert shard.exists()  # refused, never deleted
-    # train refuses it before any step
+    # train refuses it before any step: here the stage folder's cache (the default place), made at 160 x 120
     conf = _conf(tiny)
     conf["data"]["image_size"] = [80, 60]
-    conf["cache"] = {"dir": str(tmp_path)}  # its pretrain/ folder is the cache made at 160 x 120
-    folder.rename(tmp_path / "pretrain")
+    stage_cache = tmp_path / "run" / "pretrain" / T.TEACHER_CACHE
+    stage_cache.parent.mkdir(parents=True)
+    folder.rename(stage_cache)
     with pytest.raises(ProvenanceError, match="conf.image_size was"):
         T.main(conf, tmp_path / "run")
     assert not (tmp_path / "run" / "pretrain" / T.CHECKPOINT).exists()
+    # with cache.dir, caches of other records live in other folders (named by the record's hash), never met
+    record = C.record(teacher, (80, 60), "cpu", tiny / "scannet")
+    assert C.record_key(record) != C.record_key(C.record(teacher, (160, 120), "cpu", tiny / "scannet"))
+    shared = T.stage_teacher_cache("pretrain", T.load_conf({**conf, "cache": {"dir": str(tmp_path / "shared")}}),
+                                   tmp_path, {"image_size": [80, 60]}, teacher, torch.device("cpu"))
+    assert shared.folder == tmp_path / "shared" / f"pretrain-{C.record_key(record)}"
     # overwrite replaces it
     with _log(caplog):
-        disk = _disk(tmp_path / "pretrain", teacher, tiny, size=(80, 60), overwrite=True)
-    assert "replacing it" in caplog.text and not list((tmp_path / "pretrain").glob(C.SHARD_GLOB))
+        disk = _disk(stage_cache, teacher, tiny, size=(80, 60), overwrite=True)
+    assert "replacing it" in caplog.text and not list(stage_cache.glob(C.SHARD_GLOB))
     disk.close()
 
 
@@ -281,3 +288,18 @@ def test_the_record_names_the_teacher_weights_and_global_models_are_told_apart(t
     m2 = GlobalModel.load(m1.save(tmp_path / "m.npz"))
     assert C.global_model_id(m1) == C.global_model_id(m2)  # saved and loaded: the same model
     Path(tmp_path / "m.npz").unlink()
+
+
+def test_the_pipeline_training_runs_share_one_teacher_cache(tmp_path, monkeypatch):
+    from pipelines import rendernet as P
+
+    seen = []
+    monkeypatch.setattr(T, "main", lambda conf, run_dir, resume, overwrite: seen.append(conf["cache"]["dir"]))
+    monkeypatch.setattr(P, "trained_checkpoint", lambda outputs, key: None)
+    monkeypatch.setattr(P, "train_conf", lambda *args, **kwargs: T.load_conf({}))
+    P.train_checkpoints(tmp_path, tmp_path / "out", tmp_path / "model.npz")
+    assert seen == [str(tmp_path / "out" / P.TEACHER_CACHE)] * 2  # RenderNet's run, then RenderImageNet's
+    seen.clear()
+    monkeypatch.setattr(P, "train_conf", lambda *args, **kwargs: T.load_conf({"cache": {"dir": "mine"}}))
+    P.train_checkpoints(tmp_path, tmp_path / "out", tmp_path / "model.npz", which=("finetune",))
+    assert seen == ["mine"]  # a conf's own cache.dir is kept

@@ -21,10 +21,13 @@ on CUDA, ``bf16`` autocasts to bfloat16 (GradScaler off), ``off`` is float32; on
 dataset of the synthetic generator's layout (DATA/scannet for pretraining, DATA's database for fine-tuning), the
 first epoch of each stage, with the real frames, renders and teachers, in three settings per round, interleaved:
 without the teacher cache (``cache.teacher: false``, the frames computed in memory), with an empty one (cold:
-the first run) and with the one that run filled (warm: a second run). It reports each stage's wall time, the first
-epoch's steps / s (validation included, from the stage's log), the time spent getting frames (computed or loaded),
-and whether the three settings trained the same parameters (they must, bit for bit). ``--repeats`` counts how
-often a training pair (target, sources) repeats over a stage's steps (:func:`pair_repeats`).
+the first run) and with the one that run filled (warm: a second run). It reports, in wall and in CPU seconds (one
+thread: CPU seconds move less than wall seconds when other jobs share the machine), the first epoch's steps / s
+(from its first batch to the end of its last step: the batches, the steps and the checkpoint between them), each
+stage's time (its setup and the global teacher's fit, the epoch, its validation and checkpoints) and the time
+spent getting frames (computed or loaded), and whether the three settings trained the same parameters (they must,
+bit for bit). ``--repeats`` counts how often a training pair (target, sources) repeats over a stage's steps
+(:func:`pair_repeats`).
 
     python -m bench.bench_train --loop DATA [--conf confs/train_cpu.yaml] [--rounds 2] [--stages pretrain finetune]
         [--work DIR] [--threads T] [--repeats] [--json FILE]
@@ -264,23 +267,38 @@ def _params_sha(path: Path) -> str:
 
 
 class _Timers:
-    """Time spent in FrameSet.frame_arrays (getting frames), make_batch and train_step while installed."""
+    """Wall and CPU seconds spent in FrameSet.frame_arrays (getting frames), make_batch and train_step while
+    installed, and the span of a stage's training steps: from its first make_batch (the loop's first batch: the
+    validation's come after the last step of an epoch) to the end of its last train_step."""
+
+    KEYS = ("frames", "make_batch", "train_step")
 
     def __init__(self):
-        self.t = {"frames_s": 0.0, "make_batch_s": 0.0, "train_step_s": 0.0}
-        self.n = {"frames": 0, "steps": 0}
+        self.reset()
 
-    def wrap(self, owner, name: str, key: str, count: str | None = None):
+    def reset(self):
+        self.s = {f"{k}_{c}": 0.0 for k in self.KEYS for c in ("s", "cpu_s")}
+        self.n = {"frames": 0, "steps": 0}
+        self.start = self.end = None
+
+    def wrap(self, owner, name: str, key: str):
         fn = getattr(owner, name)
 
         def timed(*args, **kwargs):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
+            if key == "make_batch" and self.start is None:
+                self.start = (t, c)
             try:
                 return fn(*args, **kwargs)
             finally:
-                self.t[key] += time.perf_counter() - t
-                if count:
-                    self.n[count] += 1
+                t2, c2 = time.perf_counter(), time.process_time()
+                self.s[f"{key}_s"] += t2 - t
+                self.s[f"{key}_cpu_s"] += c2 - c
+                if key == "frames":
+                    self.n["frames"] += 1
+                if key == "train_step":
+                    self.n["steps"] += 1
+                    self.end = (t2, c2)
         setattr(owner, name, timed)
         return fn
 
@@ -331,8 +349,8 @@ def loop(data: Path, conf_path: Path = CPU_CONF, rounds: int = 2, stages=("pretr
             base = got["no cache"]
             for setting in SETTINGS[1:]:
                 ratios.append({"round": r, "stage": stage, "setting": setting,
-                               "steps_per_s_ratio": got[setting]["steps_per_s"] / base["steps_per_s"],
-                               "stage_s_ratio": got[setting]["stage_s"] / base["stage_s"],
+                               **{k: got[setting][k] / base[k] for k in ("steps_per_s", "steps_per_cpu_s", "stage_s",
+                                                                         "stage_cpu_s")},
                                "same_parameters": got[setting]["params_sha256"] == base["params_sha256"]})
     result = {"data": str(data), "conf": str(conf_path), "threads": torch.get_num_threads(), "cpus": os.cpu_count(),
               "torch": torch.__version__, "rows": rows, "ratios": ratios,
@@ -345,23 +363,24 @@ def loop(data: Path, conf_path: Path = CPU_CONF, rounds: int = 2, stages=("pretr
 
 def _timed_run(conf: dict, out: Path, r: int, setting: str) -> list[dict]:
     timers = _Timers()
-    stage_times = {}
-    originals = {}
-    originals["frame_arrays"] = timers.wrap(train_data.FrameSet, "frame_arrays", "frames_s", "frames")
-    originals["make_batch"] = timers.wrap(train, "make_batch", "make_batch_s")
-    originals["train_step"] = timers.wrap(train, "train_step", "train_step_s", "steps")
+    originals = {"frame_arrays": timers.wrap(train_data.FrameSet, "frame_arrays", "frames"),
+                 "make_batch": timers.wrap(train, "make_batch", "make_batch"),
+                 "train_step": timers.wrap(train, "train_step", "train_step")}
     train_stage = train.train_stage
-    snapshots = {}
+    stages = {}
 
     def staged(stage, *args, **kwargs):
-        before = (dict(timers.t), dict(timers.n))
-        t = time.perf_counter()
+        timers.reset()
+        t, c = time.perf_counter(), time.process_time()
         try:
             return train_stage(stage, *args, **kwargs)
         finally:
-            stage_times[stage] = time.perf_counter() - t
-            snapshots[stage] = ({k: timers.t[k] - before[0][k] for k in timers.t},
-                                {k: timers.n[k] - before[1][k] for k in timers.n})
+            (t0, c0), (t1, c1) = timers.start, timers.end
+            stages[stage] = {"stage_s": time.perf_counter() - t, "stage_cpu_s": time.process_time() - c,
+                             "steps": timers.n["steps"], "loop_s": t1 - t0, "loop_cpu_s": c1 - c0,
+                             "steps_per_s": timers.n["steps"] / (t1 - t0),
+                             "steps_per_cpu_s": timers.n["steps"] / (c1 - c0), **timers.s,
+                             "frames": timers.n["frames"]}
     train.train_stage = staged
     try:
         train.main(conf, out)
@@ -370,16 +389,13 @@ def _timed_run(conf: dict, out: Path, r: int, setting: str) -> list[dict]:
         train_data.FrameSet.frame_arrays = originals["frame_arrays"]
         train.make_batch, train.train_step = originals["make_batch"], originals["train_step"]
     rows = []
-    for stage, seconds in stage_times.items():
-        log = json.loads((out / stage / train.LOG).read_text())
-        t, n = snapshots[stage]
-        epoch = log["epochs"][0]
-        rows.append({"round": r, "setting": setting, "stage": stage, "stage_s": seconds,
-                     "epoch_s": epoch["seconds"], "steps": epoch["step"],
-                     "steps_per_s": epoch["step"] / epoch["seconds"], **t, "frames": n["frames"],
+    for stage, row in stages.items():
+        epoch = json.loads((out / stage / train.LOG).read_text())["epochs"][0]
+        rows.append({"round": r, "setting": setting, "stage": stage, **row, "epoch_s": epoch["seconds"],
                      "params_sha256": _params_sha(out / stage / train.CHECKPOINT)})
-        print(f"round {r}, {setting}, {stage}: {rows[-1]['steps_per_s']:.3f} steps/s over the first epoch, stage "
-              f"{seconds:.1f} s, frames {t['frames_s']:.1f} s", flush=True)
+        print(f"round {r}, {setting}, {stage}: {row['steps_per_s']:.3f} steps/s ({row['steps_per_cpu_s']:.3f} per "
+              f"CPU s) over the first epoch's {row['steps']} steps; stage {row['stage_s']:.1f} s "
+              f"({row['stage_cpu_s']:.1f} CPU s), frames {row['frames_cpu_s']:.1f} CPU s", flush=True)
     return rows
 
 
@@ -389,19 +405,19 @@ def loop_table(result: dict) -> str:
     def med(key, xs):
         return float(np.median([x[key] for x in xs])) if xs else float("nan")
 
-    lines = ["| stage | setting | steps / s (first epoch) | x no cache | stage s | x no cache | frames s | "
-             "same parameters |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| stage | setting | steps / s | x | steps / CPU s | x | stage CPU s | x | frames CPU s | "
+             "same parameters |", "|---|---|---|---|---|---|---|---|---|---|"]
     rows, ratios = result["rows"], result["ratios"]
     for stage in dict.fromkeys(row["stage"] for row in rows):
         for setting in SETTINGS:
             mine = [row for row in rows if row["stage"] == stage and row["setting"] == setting]
             rat = [x for x in ratios if x["stage"] == stage and x["setting"] == setting]
-            steps_x, stage_x, same = "", "", ""
-            if rat:
-                steps_x, stage_x = f"{med('steps_per_s_ratio', rat):.2f}", f"{med('stage_s_ratio', rat):.2f}"
-                same = "yes" if all(x["same_parameters"] for x in rat) else "NO"
-            lines.append(f"| {stage} | {setting} | {med('steps_per_s', mine):.3f} | {steps_x} | "
-                         f"{med('stage_s', mine):.1f} | {stage_x} | {med('frames_s', mine):.1f} | {same} |")
+            x = {k: f"{med(k, rat):.2f}" if rat else "" for k in ("steps_per_s", "steps_per_cpu_s", "stage_cpu_s")}
+            same = ("yes" if all(x["same_parameters"] for x in rat) else "NO") if rat else ""
+            lines.append(f"| {stage} | {setting} | {med('steps_per_s', mine):.3f} | {x['steps_per_s']} | "
+                         f"{med('steps_per_cpu_s', mine):.3f} | {x['steps_per_cpu_s']} | "
+                         f"{med('stage_cpu_s', mine):.1f} | {x['stage_cpu_s']} | {med('frames_cpu_s', mine):.1f} | "
+                         f"{same} |")
     return "\n".join(lines)
 
 

@@ -229,6 +229,13 @@ def test_corrupt_partial_and_stale_entries_are_handled(tmp_path, caplog, monkeyp
     disk.close()
     disk = _fake_cache(folder, tmp_path)
     assert np.array_equal(disk.get(view.name, check)["xyz"], _arrays(1)["xyz"])
+    # a read that fails during training (here: its shard's handle gone) computes the frame again, no h5py error
+    for fd in disk._shards.values():
+        fd.close()
+    caplog.clear()
+    with _log(caplog):
+        assert disk.get(view.name, check) is None
+    assert "cannot be read" in caplog.text
     disk.close()
     # a truncated shard: a clear error naming it at open (before any training step)
     shard.write_bytes(shard.read_bytes()[:200])

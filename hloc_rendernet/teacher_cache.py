@@ -296,8 +296,11 @@ class TeacherCache:
             return None
         return desc
 
-    def put_global(self, gid: str, name: str, desc: np.ndarray, model_kind: str):
-        self._add(f"{GLOBAL_GROUP}/{gid}/{name}", {"global_descriptor": desc}, {"kind": model_kind})
+    def put_global(self, gid: str, name: str, desc: np.ndarray, model):
+        """Add the global descriptor (m,) of frame ``name`` by ``model`` (its id ``gid``: :func:`global_model_id`;
+        its kind and fitted_on tag go to the group's attributes)."""
+        self._add(f"{GLOBAL_GROUP}/{gid}/{name}", {"global_descriptor": desc},
+                  {"kind": model.kind, "fitted_on": model.fitted_on})
 
     def _add(self, key: str, arrays: dict, attrs: dict):
         if self._failed:

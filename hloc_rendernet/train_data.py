@@ -113,7 +113,7 @@ class FrameSet:
         if desc is None:
             desc = self.global_model([x])[0]
             if self.disk is not None:
-                self.disk.put_global(self._global_id, name, desc, self.global_model.kind)
+                self.disk.put_global(self._global_id, name, desc, self.global_model)
         return torch.from_numpy(desc).to(self.device)
 
     def frame_arrays(self, i: int) -> dict:

@@ -199,7 +199,7 @@ def test_corrupt_partial_and_stale_entries_are_handled(tmp_path, caplog, monkeyp
     check = C.view_check(view, (8, 6))
     disk = _fake_cache(folder, tmp_path)
     disk.put(view.name, _arrays(), check)
-    disk.put_global("abc", view.name, np.ones(3, np.float32), "gem")
+    disk.put_global("abc", view.name, np.ones(3, np.float32), SimpleNamespace(kind="gem", fitted_on="x"))
     disk.close()
     (shard,) = folder.glob(C.SHARD_GLOB)
     # a stale partial of a killed writer is removed; the frame and its descriptor are read back exactly

@@ -50,12 +50,13 @@ model files it names). A run folder of another record is refused, resumed or sta
 (``--overwrite``), which deletes the run's checkpoints, logs and fitted teacher and starts it over; a folder
 with checkpoints but no record of ours is never touched. The same record: resumed (``--resume``) or started over.
 
-Teacher cache. Each stage keeps its frames' teacher outputs (and resized images and XYZ) on disk, computed once:
+Teacher cache. With ``cache.teacher: true`` (off by default) each stage keeps its frames' teacher outputs (and
+resized images and XYZ) on disk, computed once:
 in the stage folder's ``teacher-cache/`` (``cache.dir``: in ``DIR/{stage}-{hash}/``, shared by the runs of the same
 frames and teacher), checked against its own record when the stage starts (:mod:`hloc_rendernet.teacher_cache`);
 a resumed or rerun stage, or another run sharing it, loads them instead of running the teacher. It is kept when a
 run starts over (what it holds does not depend on the training conf) and the steps are bit-identical with or
-without it (``cache.teacher: false``: computed in memory each run, as before).
+without it (``cache.teacher: false``, the default: computed in memory each run).
 
 Devices. CUDA when available (``train.device: auto``), with mixed precision (``torch.autocast`` float16 +
 ``GradScaler``) when ``train.amp``; CPU otherwise (float32). Rendering runs on the same device.
@@ -157,7 +158,8 @@ default_conf = {
     },
     "cache": {
         "max_frames": 256,          # frame records kept in memory (least recently used evicted)
-        "teacher": True,            # keep each frame's teacher outputs on disk (teacher_cache): computed once
+        "teacher": False,           # keep each frame's teacher outputs on disk (teacher_cache): computed once;
+                                    #   off by default: it pays where the LRU evicts frames or runs repeat
         "dir": None,                # where: None: the stage folder's teacher-cache/; else DIR/{stage}-{its record's
                                     #   hash}/, so that runs of the same frames and teacher share it
     },

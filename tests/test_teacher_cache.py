@@ -109,15 +109,16 @@ def test_training_with_the_teacher_cache_is_bit_identical_and_a_second_run_skips
     plain = _params(run("plain", teacher=False))
     computed = len(calls)
     shared = tmp_path / "shared-cache"
-    cold = _params(run("cold", dir=str(shared)))
+    cold = _params(run("cold", teacher=True, dir=str(shared)))
     assert len(calls) == computed and len(list(shared.glob(f"pretrain-*/{C.SHARD_GLOB}"))) == 1
-    warm = _params(run("warm", dir=str(shared)))  # another run folder, the same cache
+    warm = _params(run("warm", teacher=True, dir=str(shared)))  # another run folder, the same cache
     assert calls == []
     # the default place, the stage folder: interrupted after one step, then resumed
     conf = _conf(tiny, max_steps=1)
+    conf["cache"] = {"teacher": True}
     T.main(conf, tmp_path / "part")
     assert list((tmp_path / "part" / "pretrain" / T.TEACHER_CACHE).glob(C.SHARD_GLOB))
-    resumed = _params(run("part", resume=True))
+    resumed = _params(run("part", resume=True, teacher=True))
     for params in (cold, warm, resumed):
         assert params.keys() == plain.keys() and all(torch.equal(plain[k], params[k]) for k in plain)
 
@@ -143,6 +144,7 @@ def test_a_cache_of_another_record_is_refused_with_the_shard_and_the_difference(
     # train refuses it before any step: here the stage folder's cache (the default place), made at 160 x 120
     conf = _conf(tiny)
     conf["data"]["image_size"] = [80, 60]
+    conf["cache"] = {"teacher": True}
     stage_cache = tmp_path / "run" / "pretrain" / T.TEACHER_CACHE
     stage_cache.parent.mkdir(parents=True)
     folder.rename(stage_cache)
@@ -152,7 +154,7 @@ def test_a_cache_of_another_record_is_refused_with_the_shard_and_the_difference(
     # with cache.dir, caches of other records live in other folders (named by the record's hash), never met
     record = C.record(teacher, (80, 60), "cpu", tiny / "scannet")
     assert C.record_key(record) != C.record_key(C.record(teacher, (160, 120), "cpu", tiny / "scannet"))
-    shared = T.stage_teacher_cache("pretrain", T.load_conf({**conf, "cache": {"dir": str(tmp_path / "shared")}}),
+    shared = T.stage_teacher_cache("pretrain", T.load_conf({**conf, "cache": {"teacher": True, "dir": str(tmp_path / "shared")}}),
                                    tmp_path, {"image_size": [80, 60]}, teacher, torch.device("cpu"))
     assert shared.folder == tmp_path / "shared" / f"pretrain-{C.record_key(record)}"
     # overwrite replaces it

@@ -154,8 +154,9 @@ def test_a_cache_of_another_record_is_refused_with_the_shard_and_the_difference(
     # with cache.dir, caches of other records live in other folders (named by the record's hash), never met
     record = C.record(teacher, (80, 60), "cpu", tiny / "scannet")
     assert C.record_key(record) != C.record_key(C.record(teacher, (160, 120), "cpu", tiny / "scannet"))
-    shared = T.stage_teacher_cache("pretrain", T.load_conf({**conf, "cache": {"teacher": True, "dir": str(tmp_path / "shared")}}),
-                                   tmp_path, {"image_size": [80, 60]}, teacher, torch.device("cpu"))
+    shared_conf = T.load_conf({**conf, "cache": {"teacher": True, "dir": str(tmp_path / "shared")}})
+    shared = T.stage_teacher_cache("pretrain", shared_conf, tmp_path, {"image_size": [80, 60]}, teacher,
+                                   torch.device("cpu"))
     assert shared.folder == tmp_path / "shared" / f"pretrain-{C.record_key(record)}"
     # overwrite replaces it
     with _log(caplog):

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from hloc_rendernet import evaluate, localize, logger, filenames, provenance
+from hloc_rendernet import evaluate, filenames, localize, logger, provenance
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import FormatError, open_h5, parse_retrieval, read_poses, require_file
 

@@ -53,7 +53,7 @@ import numpy as np
 import torch
 
 from hloc_rendernet import build_virtual_db as B
-from hloc_rendernet import compat, logger, filenames
+from hloc_rendernet import compat, filenames, logger
 from hloc_rendernet import match_features, provenance
 from hloc_rendernet import train as T
 from hloc_rendernet.io import list_h5_names, open_h5, require_file

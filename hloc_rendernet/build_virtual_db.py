@@ -78,7 +78,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import logger, filenames, provenance
+from . import filenames, logger, provenance
 from . import virtual_views as vv
 from .compat import cast_like, check_teachers, global_target, local_teacher_of, match_global_space, reference_group
 from .conf import merge_conf

@@ -33,7 +33,7 @@ from typing import Callable, Iterable
 import numpy as np
 from tqdm import tqdm
 
-from . import logger, filenames, provenance
+from . import filenames, logger, provenance
 from .io import FormatError, atomic_h5, open_h5, require_file, write_group
 
 

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import extract_features, logger, filenames, provenance
+from . import extract_features, filenames, logger, provenance
 from .io import atomic_h5, list_h5_names, open_h5, write_group
 from .teachers import get_model
 from .teachers.global_descriptors import GlobalModel

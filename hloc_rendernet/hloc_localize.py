@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import localize, logger, filenames, provenance
-from .datasets.inloc import IPHONE7_FOCAL
+from . import filenames, localize, logger, provenance
+from .datasets.inloc import IPHONE7_FOCAL, InLocDataset
 from .geometry import camera_matrix, rotmat_to_qvec
 from .io import parse_retrieval
 
@@ -99,7 +99,6 @@ def _hloc_localize(dataset_dir, retrieval, features, matches, results, skip_matc
     if skip_matches is None:
         skip_matches = conf["skip_matches"]
     if dataset is None:
-        from .datasets.inloc import InLocDataset
         dataset = InLocDataset(dataset_dir)
     localize.check_inputs(retrieval, features, matches)
     rec = localize.record(getattr(dataset, "root", dataset_dir), retrieval, features, matches,
@@ -134,7 +133,7 @@ def _hloc_localize(dataset_dir, retrieval, features, matches, results, skip_matc
                 p.unlink()
         return localize.main(dataset_dir, retrieval, features, matches, results, skip_matches, conf=conf,
                              dataset=dataset, overwrite=overwrite)
-    _json_logs_from_inloc(Path(f"{results}_logs.pkl"), Path(results),
+    _json_logs_from_inloc(filenames.logs(results, "pkl"), Path(results),
                           {"skip_matches": skip_matches, "ransac_seed": conf["ransac_seed"]})
     for p in written:
         provenance.write_record(p, rec)

@@ -36,7 +36,7 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from . import db_points, logger, filenames, provenance
+from . import db_points, filenames, logger, provenance
 from .datasets.inloc import InLocDataset, view_floor
 from .db_points import interpolate_xyz
 from .geometry import reprojection_inliers, rotmat_to_qvec

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from hloc_rendernet import db_points, geometry, io, localize, match_features, filenames, provenance
+from hloc_rendernet import db_points, filenames, geometry, io, localize, match_features, provenance
 from hloc_rendernet.io import FormatError
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -18,9 +18,10 @@ only), ``finetune`` (then fine-tuned on the database cutouts), ``render_image`` 
 fine-tuned by the same script). The global teacher of training is the database's own fitted model (the VLAD
 codebook and whitening that extract_global learned on the database), so that RenderNet_G of every checkpoint
 outputs descriptors in the space of the real database's; fitting the teacher on database *images* is not
-training RenderNet on them, and the ``w/o finetune`` network never saw a database cutout as a target. The
-training runs share one teacher cache (``OUTPUTS/teacher-cache``, train's ``cache.dir``): the second run loads the
-frames' teacher outputs the first one computed (:mod:`hloc_rendernet.teacher_cache`).
+training RenderNet on them, and the ``w/o finetune`` network never saw a database cutout as a target. With
+train's ``cache.teacher`` on (off by default), the training runs share one teacher cache (``OUTPUTS/teacher-cache``,
+train's ``cache.dir``): the second run loads the frames' teacher outputs the first one computed
+(:mod:`hloc_rendernet.teacher_cache`).
 """
 
 from __future__ import annotations

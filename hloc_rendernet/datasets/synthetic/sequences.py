@@ -37,7 +37,7 @@ from ... import logger
 from .layout import FLOOR_STYLES, _build_scene
 from .presets import _rng
 from .scene import Scene
-from .writers import SCANNET_INTRINSICS, _write_scannet_scene
+from .writers import SCANNET_INTRINSICS, _write_scannet_scene, scene_name
 
 STREAM = "sequences"
 SCENE_NAME = re.compile(r"scene(\d{4})_00")
@@ -49,11 +49,6 @@ BENCHMARK_HEIGHTS = tuple(sorted({float(s["height"]) for s in FLOOR_STYLES.value
 # Nothing moves: the query-time world of a sequence building is its scans' world (the sequences see only this one).
 _STATIC = {"furniture_moved_frac": 0.0, "furniture_removed_frac": 0.0, "furniture_added": 0.0,
            "move_distance": (0.0, 0.0)}
-
-
-def scene_name(k: int) -> str:
-    """The ScanNet folder name of scene k."""
-    return f"scene{k:04d}_00"
 
 
 def _range(value, what: str) -> tuple[float, float]:

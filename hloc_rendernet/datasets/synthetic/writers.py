@@ -383,12 +383,17 @@ def _write_scannet_scene(scene: Scene, knobs: dict, seed: int, stream: str, name
     _pmap(do_frame, range(len(poses)), workers, f"{stream} {name}", progress)
 
 
+def scene_name(k: int) -> str:
+    """The ScanNet folder name of scene k (every preset's sequences)."""
+    return f"scene{k:04d}_00"
+
+
 def _generate_scannet(knobs: dict, seed: int, root: Path, workers: int):
     """The InLoc-layout presets' training sequences: scene k walks through a building of the floor style
     ``FLOOR_STYLES`` alternates, drawn from the streams (seed, "scannet-sceneXXXX_00", ...)."""
     styles = list(FLOOR_STYLES)
     for k in range(knobs["scannet_scenes"]):
-        name = f"scene{k:04d}_00"
+        name = scene_name(k)
         style = {**FLOOR_STYLES[styles[k % 2]], "offset": (0.0, 0.0, 0.0)}
         scene = _build_scene(knobs, seed, f"scannet-{name}", style, knobs["scannet_rooms"])
         _write_scannet_scene(scene, knobs, seed, "scannet", name, root / "scannet" / name, workers)

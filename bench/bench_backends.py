@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hloc_rendernet import backends, logger
+from hloc_rendernet import backends, filenames, logger
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.geometry import pose_error
 from hloc_rendernet.io import parse_retrieval, read_poses, write_pairs
@@ -35,10 +35,11 @@ BACKENDS = ("own", "hloc")
 
 def baseline_files(outputs: Path) -> dict:
     """features, matches conf name and retrieval pairs of the Baseline run in ``outputs`` (from its logs)."""
-    logs = sorted(Path(outputs).glob("InLoc_hloc-rendernet_*_baseline.txt_logs.json"))
+    pattern = filenames.logs(filenames.results("", "*", "*", "*", "", "baseline")).name  # the Baseline's logs
+    logs = sorted(Path(outputs).glob(pattern))
     if not logs:
-        raise FileNotFoundError(f"no Baseline results logs (InLoc_hloc-rendernet_*_baseline.txt_logs.json) in "
-                                f"{outputs}: run python -m pipelines.inloc --outputs {outputs} first")
+        raise FileNotFoundError(f"no Baseline results logs ({pattern}) in {outputs}: run python -m pipelines.inloc "
+                                f"--outputs {outputs} first")
     data = json.loads(logs[0].read_text())
     matcher = logs[0].name.split("_")[3]  # InLoc_hloc-rendernet_{local}_{matcher}_{global}{k}_baseline.txt
     return {"features": Path(data["features"]), "retrieval": Path(data["retrieval"]), "matcher": matcher}

@@ -33,7 +33,10 @@ so that is its true correspondence). ``available`` counts the projected keypoint
 Global: cosine of RenderNet_G's descriptor (in the database's space, as build_virtual_db makes it: raw targets
 whitened with the database's fitted model, whitened ones checked with ``match_global_space``) to the global
 descriptor of the real target in global-feats.h5, and R@1: the real target is the nearest of all real database
-descriptors; beside the fitted global model applied to the projected features (``global_descriptor: teacher``).
+descriptors, and the rank of the real target among them (1: nearest); beside the fitted global model applied to
+the projected features and to each checkpoint's revised ones (its dense map for gem, its local descriptors for VLAD:
+``global_descriptor: teacher``). ``--global_model`` may be a model fitted elsewhere (train's generic
+``global-teacher.npz``), with ``--global_features`` written by ``extract_global --fixed_model`` that same model.
 Where a checkpoint's global space does not match the database's (``check_teachers``, ``global_target``,
 ``match_global_space`` of :mod:`~hloc_rendernet.compat` raise), only its local rows are reported, with the reason.
 
@@ -62,12 +65,13 @@ from hloc_rendernet.rendernet import load_checkpoint, load_model
 from hloc_rendernet.teachers import get_model
 from hloc_rendernet.teachers.global_descriptors import GlobalModel
 from hloc_rendernet.teachers.xfeat import sample_dense_descriptors
-from hloc_rendernet.virtual_sources import LOCAL_DESCRIPTORS, Describer, SourceProvider
+from hloc_rendernet.virtual_sources import LOCAL_DESCRIPTORS, Describer, SourceProvider, teacher_global
 
 PROJECTED = "projected (w/o local)"
 PROJECTED_MAP = "projected map F_p"
 TEACHER = "teacher (real image)"
 PROJECTED_GLOBAL = "global teacher on F_p (global_descriptor: teacher)"
+REVISED_GLOBAL = "global teacher on {}'s output (global_descriptor: teacher)"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -274,7 +278,7 @@ def main(dataset_dir: Optional[Path], features: Path, checkpoints: Sequence[Path
             real_global = (db, np.stack([fd[n]["global_descriptor"][()].astype(np.float32) for n in db]))
 
     provider = HeldOutSources(dataset, features, conf, device)
-    teacher_global = Describer("projected", None, gmodel, None, {**conf, "global_descriptor": "teacher"}, device) \
+    projected_global = Describer("projected", None, gmodel, None, {**conf, "global_descriptor": "teacher"}, device) \
         if gmodel is not None else None
     matcher = get_model(match_features.confs["NN-mutual"]["model"]["name"])(
         match_features.confs["NN-mutual"]["model"]).eval()
@@ -284,7 +288,8 @@ def main(dataset_dir: Optional[Path], features: Path, checkpoints: Sequence[Path
                             (f"{PROJECTED} [render {rc}]", f"{PROJECTED_MAP} [render {rc}]"))] + \
         [r["label"] for r in nets]
     acc = {m: {"cos": [], "l2": [], "matches": [], "correct": [], "delta": []} for m in methods}
-    glob_acc = {k: {"cos": [], "rank": []} for k in [PROJECTED_GLOBAL] + [r["label"] for r in nets if r["target"]]}
+    glob_acc = {k: {"cos": [], "rank": []} for k in [PROJECTED_GLOBAL] + [r["label"] for r in nets if r["target"]]
+                + [REVISED_GLOBAL.format(r["label"]) for r in nets]}
     per_view, kept, skipped, available, n_kp = [], {}, {}, [], []
 
     for name in targets:
@@ -328,12 +333,15 @@ def main(dataset_dir: Optional[Path], features: Path, checkpoints: Sequence[Path
             for r in nets:
                 if r["render"] != rc:
                     continue
-                desc, glob, _ = r["describer"](out, camera)
+                desc, glob, dense = r["describer"](out, camera)
                 descs[r["label"]] = _normalize(store(desc))
                 if r["target"] and real_global is not None:
                     _global_scores(glob_acc[r["label"]], glob, real_global, name)
-            if rc_i == 0 and teacher_global is not None:
-                _, glob, _ = teacher_global(out, camera)
+                if real_global is not None:  # the global teacher over the revised features, whatever G learned
+                    _global_scores(glob_acc[REVISED_GLOBAL.format(r["label"])], teacher_global(gmodel, desc, dense),
+                                   real_global, name)
+            if rc_i == 0 and projected_global is not None:
+                _, glob, _ = projected_global(out, camera)
                 _global_scores(glob_acc[PROJECTED_GLOBAL], glob, real_global, name)
             for m, d in descs.items():
                 cos = (d * tch).sum(0)

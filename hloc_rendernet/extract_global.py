@@ -2,7 +2,9 @@
 
 The chosen model (``gem`` or ``vlad``, see ``teachers/global_descriptors.py``) is fitted on the
 database names only and saved to an .npz (or loaded from one), then applied to the database and
-the queries. Output: one group per name with ``global_descriptor`` (D,), float16 with ``as_half``.
+the queries; or (``--fixed_model``) a model fitted elsewhere, such as the generic global teacher that
+training fits on its sequences, is applied as it is. Output: one group per name with ``global_descriptor``
+(D,), float16 with ``as_half``.
 
 - ``gem`` pools XFeat's dense map: read from ``local_features`` when it holds ``dense_descriptors``
   (written with the ``xfeat-dense`` conf), else computed from the images.
@@ -177,15 +179,33 @@ def load_or_fit(conf: dict, model_path: Path, db_inputs: Sequence, overwrite: bo
     return model, raw, True
 
 
+def load_fixed(conf: dict, path: Path) -> GlobalModel:
+    """A global model fitted elsewhere (e.g. train's ``global-teacher.npz``, fitted on the training sequences),
+    applied as it is; its kind must be the conf's."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"fixed global model not found: {path}")
+    try:
+        model = GlobalModel.load(path)
+    except Exception as e:  # a truncated or foreign .npz: say which file
+        raise ValueError(f"fixed global model {path} cannot be read as a fitted global model: {e}") from e
+    if model.kind != conf["model"]["name"]:
+        raise ValueError(f"fixed global model {path} is a {model.kind!r} model, the conf names "
+                         f"{conf['model']['name']!r}: use the conf of its kind")
+    return model
+
+
 def main(conf: dict, image_dir: Path, export_dir: Path | None = None, db_list=None, query_list=None,
          local_features: Path | None = None, model_path: Path | None = None, global_path: Path | None = None,
-         as_half: bool = True, overwrite: bool = False) -> Path:
+         as_half: bool = True, overwrite: bool = False, fixed_model: Path | None = None) -> Path:
     """Fit (or load) the global model on db_list, then write global descriptors of db_list + query_list.
 
     global_path defaults to ``export_dir / (conf['output'] + '.h5')``, model_path to
     ``<global_path stem>-model.npz`` beside it. Both carry a provenance record (:func:`model_record`,
     :func:`record`): under a matching one, names already in global_path are skipped (all recomputed if the model
     had to be fitted anew); another record is refused unless overwrite, which refits / rewrites.
+    fixed_model: a model fitted elsewhere (:func:`load_fixed`), applied without fitting (model_path is ignored;
+    global_path's record names this file, so the same output of another model is refused as usual).
     """
     logger.info(f"Extracting global descriptors with configuration:\n{pprint.pformat(conf)}")
     if db_list is None:
@@ -200,15 +220,24 @@ def main(conf: dict, image_dir: Path, export_dir: Path | None = None, db_list=No
             raise ValueError("Give either export_dir or global_path")
         global_path = Path(export_dir, conf["output"] + ".h5")
     global_path = Path(global_path)
-    model_path = Path(model_path) if model_path is not None else filenames.global_model(global_path)
+    if fixed_model is not None:
+        model_path = Path(fixed_model)
+    elif model_path is not None:
+        model_path = Path(model_path)
+    else:
+        model_path = filenames.global_model(global_path)
     global_path.parent.mkdir(parents=True, exist_ok=True)
     if global_path.exists():  # refuse a file not ours before any work
         provenance.check_owned(global_path, "extract_global", "global features file")
 
     inputs = _inputs(conf, image_dir, export_dir, names, local_features)
     used_features = inputs.path if isinstance(inputs, H5Inputs) else None
-    model, raw, refitted = load_or_fit(conf, model_path, _FirstN(inputs, len(db_names)), overwrite,
-                                       names_tag(db_names), model_record(conf, image_dir, db_names, used_features))
+    if fixed_model is not None:
+        model, raw, refitted = load_fixed(conf, model_path), {}, False
+        logger.info("Applying the fixed %s model %s (fitted on %s).", model.kind, model_path, model.fitted_on or "?")
+    else:
+        model, raw, refitted = load_or_fit(conf, model_path, _FirstN(inputs, len(db_names)), overwrite,
+                                           names_tag(db_names), model_record(conf, image_dir, db_names, used_features))
     rec = record(conf, image_dir, model_path, used_features, as_half)
     todo = range(len(names))
     if provenance.prepare(global_path, rec, overwrite, "global features file") == "reuse":
@@ -241,8 +270,10 @@ if __name__ == "__main__":
     parser.add_argument("--local_features", type=Path)
     parser.add_argument("--model_path", type=Path)
     parser.add_argument("--global_path", type=Path)
+    parser.add_argument("--fixed_model", type=Path,
+                        help="apply this fitted model (e.g. train's pretrain/global-teacher.npz), fit none")
     parser.add_argument("--as_half", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args()
     main(confs[args.conf], args.image_dir, args.export_dir, args.db_list, args.query_list, args.local_features,
-         args.model_path, args.global_path, args.as_half, args.overwrite)
+         args.model_path, args.global_path, args.as_half, args.overwrite, args.fixed_model)

@@ -28,12 +28,14 @@ Global teacher. ``teachers.global`` names a :class:`~hloc_rendernet.teachers.glo
 targets and saved to the stage folder; resuming reloads that file, so the targets do not change. For
 fine-tuning, ``finetune.global_model_path`` should be the database's own model (what ``extract_global`` wrote):
 RenderNet_G must produce descriptors in the space the real database descriptors live in; without it one is
-fitted on the fine-tuning cutouts. With ``gem``, RenderNet_G's head is the teacher's shape (``global_head_dim``
-= 64): its FC is initialised with the teacher's whitening and frozen (``init_heads``), so the network learns the
-whitening-independent pooled feature, and the FC is simply swapped for the database's whitening when
-fine-tuning. RenderNet_L's last 1 x 1 conv is XFeat's (``block_fusion[2]``), frozen too. The teacher names in
-the checkpoints are ``{"local": "xfeat", "global": "gem", "global_fitted_on": tag}``; a checkpoint whose
-``local`` / ``global`` teacher differs from the conf's raises a ValueError when resumed or fine-tuned from.
+fitted on the fine-tuning cutouts; ``"pretrain"`` keeps the pretraining stage's teacher, a generic one fitted on
+the training sequences and not on the database (``extract_global --fixed_model`` then describes the database with
+it, so that real and virtual views share that teacher). With ``gem``, RenderNet_G's head is the teacher's shape
+(``global_head_dim`` = 64): its FC is initialised with the teacher's whitening and frozen (``init_heads``), so the
+network learns the whitening-independent pooled feature, and the FC is simply swapped for the database's
+whitening when fine-tuning. RenderNet_L's last 1 x 1 conv is XFeat's (``block_fusion[2]``), frozen too. The
+teacher names in the checkpoints are ``{"local": "xfeat", "global": "gem", "global_fitted_on": tag}``; a checkpoint
+whose ``local`` / ``global`` teacher differs from the conf's raises a ValueError when resumed or fine-tuned from.
 
 Determinism and resume. Everything is seeded from ``seed``: the model's initialisation (torch), the epoch's
 target order and each batch's sources (numpy generators derived from (seed, stage, epoch, batch), so a batch
@@ -110,6 +112,7 @@ BEST = "checkpoint_best.pt"
 LOG = "train_log.json"
 LOSS_PLOT = "train_losses.png"  # beside the log: its losses per epoch (plot_losses)
 GLOBAL_TEACHER = "global-teacher.npz"
+PRETRAIN_TEACHER = "pretrain"  # finetune.global_model_path: keep the pretraining stage's global teacher
 TEACHER_CACHE = "teacher-cache"  # the stage's teacher cache folder (cache.dir None); kept when a run starts over
 STAGES = {"pretrain": 0, "finetune": 1}
 
@@ -166,7 +169,9 @@ default_conf = {
     "finetune": {
         "dataset_dir": None,        # InLoc-layout dataset root; None: no fine-tuning
         "init": None,               # checkpoint to start from (None: this run's pretraining, else from scratch)
-        "global_model_path": None,  # the database's global model (.npz of extract_global); None: fit one
+        "global_model_path": None,  # the database's global model (.npz of extract_global); None: fit one on the
+                                    #   cutouts; "pretrain": the pretraining stage's teacher (a generic one, fitted
+                                    #   on the sequences: extract_global --fixed_model it for the database)
         "floors": None,             # floors of the database used (None: all)
         "names": None,              # or an explicit list of cutout names
         "max_cutouts": None,        # first n cutouts (sorted names) only
@@ -298,7 +303,12 @@ def _global_model(conf: dict, stage: str, stage_dir: Path, frames: FrameSet, fit
                   seed: int, resumed: bool = False) -> GlobalModel:
     gconf = dict(conf["teachers"]["global"])
     model_path, fit_max = gconf.pop("model_path", None), gconf.pop("fit_max_frames", 2000)
-    if stage == "finetune" and conf["finetune"]["global_model_path"]:
+    if stage == "finetune" and conf["finetune"]["global_model_path"] == PRETRAIN_TEACHER:
+        model_path = stage_dir.parent / "pretrain" / GLOBAL_TEACHER  # this run's pretraining teacher, kept
+        if not model_path.is_file():
+            raise FileNotFoundError(f"finetune.global_model_path {PRETRAIN_TEACHER!r}: this run has no pretraining "
+                                    f"teacher {model_path} (pretrain first, with data.scannet_dir set)")
+    elif stage == "finetune" and conf["finetune"]["global_model_path"]:
         model_path = conf["finetune"]["global_model_path"]
     saved = stage_dir / GLOBAL_TEACHER
     if model_path is None and resumed and saved.exists():  # resuming: the targets must not change

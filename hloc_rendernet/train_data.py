@@ -251,10 +251,10 @@ def projected_keypoints(renders: list[dict], cameras: list[dict], max_keypoints:
 def _scannet_frames(conf: dict):
     d = conf["data"]
     root = Path(d["scannet_dir"])
-    if not root.exists() and d.get("synthetic"):
+    if d.get("synthetic"):  # generated if missing, resumed if unfinished, a no-op if complete
         from .datasets import synthetic
         syn = dict(d["synthetic"])
-        logger.info("Generating the synthetic dataset (%s) for %s.", syn, root)
+        logger.info("The synthetic dataset (%s) for %s.", syn, root)
         synthetic.main(root.parent, preset=syn.get("preset", "demo"), seed=int(syn.get("seed", 0)))
     scenes = list_scenes(root)
     views, groups, orders = [], [], []

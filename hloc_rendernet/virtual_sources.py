@@ -139,6 +139,13 @@ class SourceProvider:
         return src
 
 
+def teacher_global(global_model: GlobalModel, descriptors: np.ndarray, dense: np.ndarray) -> np.ndarray:
+    """The global teacher over a view's revised features (D,): VLAD of its local descriptors (n, M), GeM of its
+    dense map (n, h, w)."""
+    raw = global_model.aggregate(descriptors if global_model.kind == "vlad" else dense)
+    return global_model.transform(raw[None])[0]
+
+
 class Describer:
     """The per-mode descriptor computation of one rendered view."""
 
@@ -169,8 +176,7 @@ class Describer:
             dense = pred["dense_descriptors"]
             desc = rendernet_local_descriptors(self.net, pred, rendered, kp, size, self.conf["local_descriptors"])
             if self.conf["global_descriptor"] == "teacher":
-                raw = gm.aggregate(desc.cpu().numpy() if gm.kind == "vlad" else dense[0].cpu().numpy())
-                glob = gm.transform(raw[None])[0]
+                glob = teacher_global(gm, desc.cpu().numpy(), dense[0].cpu().numpy())
             else:
                 glob = self._global_from_net(pred["global_descriptor"])
             return desc.cpu().numpy(), glob, dense[0].cpu().numpy()

@@ -48,7 +48,9 @@ def test_untrained_residual_rendernet_equals_projected(env):
     assert rows[R.TEACHER]["cos_mean"] == pytest.approx(0, abs=1e-4)
     assert rows[R.TEACHER]["correct_per_view"] > 0
     # the checkpoint's teachers (xfeat, vlad) and dimension match the database's: the global part is compared
-    assert [g["method"] for g in res["global"]] == [R.PROJECTED_GLOBAL, "untrained"] and not res["global_skipped"]
+    assert [g["method"] for g in res["global"]] == [R.PROJECTED_GLOBAL, "untrained",
+                                                    R.REVISED_GLOBAL.format("untrained")] and not res["global_skipped"]
+    assert all(1 <= g["rank_median"] <= g["database"] for g in res["global"])
     print(R.format_tables(res))
 
     full = []
@@ -73,7 +75,7 @@ def test_untrained_residual_rendernet_equals_projected(env):
 def test_untrained_rendernet_equals_projected_everywhere_in_the_correction_form(env):
     # 'keypoint_correction' reads L only where F_p exists: no synthesised cell reaches a keypoint near a hole
     kwargs = dict(dataset=env["dataset"], names=env["db"], val_frame_every=4, max_targets=4, keep_descriptors=True)
-    res = R.main(None, env["clean"] / "feats.h5", [env["ckpt"]], ["untrained"], None,
+    res = R.main(None, env["clean"] / "feats.h5", [env["ckpt"]], ["untrained"], env["clean"] / "global-feats.h5",
                  conf={"local_descriptors": "keypoint_correction"}, **kwargs)
     assert res["local_descriptors"] == "keypoint_correction"
     near_holes = 0
@@ -84,3 +86,8 @@ def test_untrained_rendernet_equals_projected_everywhere_in_the_correction_form(
     assert near_holes > 0  # keypoints whose residual form the head's cells would move
     rows = {r["method"]: r for r in res["local"]}
     assert rows["untrained"]["correct_per_view"] == pytest.approx(rows[R.PROJECTED]["correct_per_view"])
+    # the global teacher (VLAD) over those same descriptors: the projected row's cosines and ranks
+    glob = {g["method"]: g for g in res["global"]}
+    revised, projected = glob[R.REVISED_GLOBAL.format("untrained")], glob[R.PROJECTED_GLOBAL]
+    assert revised["cos_mean"] == pytest.approx(projected["cos_mean"], abs=1e-4)
+    assert revised["rank_median"] == projected["rank_median"] and revised["views"] == projected["views"] == 4

@@ -9,6 +9,7 @@ from skimage import data
 
 from hloc_rendernet import extract_features, extract_global, match_features, pairs_from_retrieval
 from hloc_rendernet.io import FormatError, names_to_pair, parse_pairs, read_global, read_matches, write_pairs
+from hloc_rendernet.teachers.global_descriptors import GlobalModel
 from hloc_rendernet.teachers.xfeat import XFeat
 
 
@@ -210,6 +211,42 @@ def test_extract_global_errors(dataset, features, tmp_path):
     assert len(datasets_of(path)) == len(db)
     with pytest.raises(FileNotFoundError, match="db/unknown.png"):
         extract_global.main(small_global_conf("gem"), root, tmp_path, db_list=db + ["db/unknown.png"])
+
+
+def test_extract_global_applies_a_fixed_model_fitted_elsewhere(dataset, features, tmp_path):
+    # a model fitted on other images (train's generic global teacher, fitted on its sequences) describes this
+    # database as it is: no fitting, the record names the model file, another model is refused without overwrite
+    root, db, queries = dataset
+    conf = small_global_conf("vlad")
+    fitted = extract_global.main(conf, root, tmp_path / "fit", db_list=db[:6], local_features=features)
+    model_file = fitted.parent / (fitted.stem + "-model.npz")
+    before = model_file.read_bytes()
+    out = extract_global.main(conf, root, global_path=tmp_path / "fixed.h5", db_list=db, query_list=queries,
+                              local_features=features, fixed_model=model_file)
+    assert model_file.read_bytes() == before and not (tmp_path / "fixed-model.npz").exists()
+    model = GlobalModel.load(model_file)
+    with h5py.File(features, "r") as fd:
+        raw = model.aggregate(fd[db[-1]]["descriptors"][()].astype(np.float32))
+    np.testing.assert_allclose(read_global(out, [db[-1]])[0], model.transform(raw[None])[0], atol=2e-3)
+    assert len(datasets_of(out)) == len(db + queries)
+    other = extract_global.main({**conf, "model": {**conf["model"], "pca_dim": 4}}, root, tmp_path / "fit4",
+                                db_list=db[:6], local_features=features)
+    with pytest.raises(ValueError, match="overwrite"):  # the same output, another fixed model
+        extract_global.main(conf, root, global_path=out, db_list=db, local_features=features,
+                            fixed_model=other.parent / (other.stem + "-model.npz"))
+    assert len(datasets_of(out)) == len(db + queries)  # untouched
+    with pytest.raises(ValueError, match="is a 'vlad' model, the conf names 'gem'"):
+        extract_global.main(small_global_conf("gem"), root, global_path=tmp_path / "g.h5", db_list=db,
+                            fixed_model=model_file)
+    with pytest.raises(FileNotFoundError, match="fixed global model not found: .*nowhere.npz"):
+        extract_global.main(conf, root, global_path=tmp_path / "g.h5", db_list=db, local_features=features,
+                            fixed_model=tmp_path / "nowhere.npz")
+    corrupt = tmp_path / "corrupt.npz"
+    corrupt.write_bytes(b"not an npz")
+    with pytest.raises(ValueError, match="corrupt.npz cannot be read"):
+        extract_global.main(conf, root, global_path=tmp_path / "g.h5", db_list=db, local_features=features,
+                            fixed_model=corrupt)
+    assert not (tmp_path / "g.h5").exists()
 
 
 def test_pairs_from_retrieval_never_pairs_an_image_with_itself(tmp_path):

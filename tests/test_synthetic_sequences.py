@@ -67,7 +67,7 @@ def test_only_the_scannet_layout_the_trainer_reads(seq):
 
 def test_trainer_generates_it_from_data_synthetic(seq, tmp_path):
     """data.synthetic: {preset, seed} with a missing scannet_dir generates the sequences there: scene 0's bytes are
-    the fixture's (one scene: no worker process to start)."""
+    the fixture's (one scene: no worker process to start); with more scenes asked, the folder is completed."""
     root = tmp_path / "gen" / "scannet"
     preset = {**SEQ, "scannet_scenes": 1}
     conf = train.load_conf({"data": {"scannet_dir": str(root), "synthetic": {"preset": preset, "seed": SEED},
@@ -75,6 +75,10 @@ def test_trainer_generates_it_from_data_synthetic(seq, tmp_path):
     views, *_ = train_data._scannet_frames(conf)
     assert len(views) == 5
     assert _hashes(root / "scene0000_00") == _hashes(seq / "scannet" / "scene0000_00")
+    # an existing folder of fewer scenes (or an unfinished one) is completed, not refused: the fixture's bytes
+    conf["data"]["synthetic"]["preset"] = {**SEQ, "scannet_scenes": 2}
+    views, *_ = train_data._scannet_frames(conf)
+    assert len(views) == 10 and _hashes(root.parent) == _hashes(seq)
 
 
 def test_buildings_are_not_the_benchmarks(seq):

@@ -182,6 +182,24 @@ def test_finetune_never_uses_target_as_source(dataset, tmp_path, monkeypatch):
                    for s in sources)
 
 
+def test_finetune_keeps_the_pretraining_teacher(dataset, tmp_path):
+    # finetune.global_model_path "pretrain": the generic teacher fitted on the sequences is the fine-tuning target
+    # too (not one fitted on the database), and the database is described with it (extract_global --fixed_model)
+    from hloc_rendernet.datasets.inloc import InLocDataset
+    names = InLocDataset(dataset).database_names(["DUC1"])[:12]
+    conf = _conf(dataset, epochs=1)
+    conf["finetune"] = {"names": names, "val_frame_every": 4, "epochs": 1, "pairs_per_epoch": 2,
+                        "global_model_path": T.PRETRAIN_TEACHER}
+    no_pretrain = {**conf, "data": {**conf["data"], "scannet_dir": None}}
+    with pytest.raises(FileNotFoundError, match="no pretraining teacher .*pretrain/global-teacher.npz"):
+        T.main(no_pretrain, tmp_path / "alone", finetune_dir=dataset)
+    out = T.main(conf, tmp_path / "run", finetune_dir=dataset)
+    pre, fine = tmp_path / "run" / "pretrain", tmp_path / "run" / "finetune"
+    assert (fine / T.GLOBAL_TEACHER).read_bytes() == (pre / T.GLOBAL_TEACHER).read_bytes()
+    tags = [load_checkpoint(p)["teachers"]["global_fitted_on"] for p in (pre / T.CHECKPOINT, out)]
+    assert tags[0] == tags[1] and tags[0].startswith("pretrain-")
+
+
 def test_loss_plot_draws_the_curves_of_the_log(tmp_path):
     epochs = [{"epoch": i, "train_total": 5.0 - 0.3 * i, "val_total": 5.2 - 0.2 * i, "train_local": 3.0 - 0.2 * i}
               for i in range(4)]
@@ -292,3 +310,19 @@ def test_render_image_finetune_and_build_virtual_db(dataset, render_image_run, t
     with h5py.File(feats, "r") as fd:
         g = fd[view["name"]]
         assert g.attrs["rendernet_mode"] == "render_image" and g["descriptors"].shape == (64, len(g["keypoints"]))
+
+
+def test_the_long_cpu_schedule_conf():
+    # confs/train_long_cpu.yaml: at least 10,000 pretraining steps on the sequences preset, then fine-tuning toward
+    # the pretraining's generic global teacher; the same loss and batch as train_cpu.yaml (only data and steps differ)
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1] / "confs"
+    long, short = T.load_conf(root / "train_long_cpu.yaml"), T.load_conf(root / "train_cpu.yaml")
+    steps = long["train"]["epochs"] * -(-long["train"]["pairs_per_epoch"] // long["train"]["batch_size"])
+    assert steps >= 10_000
+    assert long["data"]["synthetic"] == {"preset": "sequences", "seed": 0}
+    assert long["finetune"]["global_model_path"] == T.PRETRAIN_TEACHER and long["cache"]["teacher"]
+    for key in ("loss", "model", "teachers", "render", "seed"):
+        assert long[key] == short[key], key
+    assert long["train"]["batch_size"] == short["train"]["batch_size"]
+    assert long["data"]["image_size"] == short["data"]["image_size"]

@@ -5,10 +5,10 @@
 # preset's 40 generated ScanNet-layout sequences of 100 frames (buildings of their own: storey heights and the
 # other ranges of that preset, no InLoc-layout preset's), the last 4 scenes held out for the validation loss;
 # generated into datasets/sequences if missing (about 23 minutes on 2 idle cores; resumed if interrupted).
-# Then fine-tuning on DATASET_DIR's cutouts: 2 epochs x 500 steps. The cost on one core is about 1.1 CPU s a step
-# (docs/results.md, "The long CPU schedule"): about 3 hours of pretraining, 20 minutes of fine-tuning; rerun the
+# Then fine-tuning on DATASET_DIR's cutouts: 2 epochs x 500 steps. The cost on one core is about 1.5 s a step
+# (docs/results.md, "The long CPU schedule"): about 4.2 hours of pretraining, 23 minutes of fine-tuning; rerun the
 # same command (--resume) to continue an interrupted run: resume is bit-identical on the CPU, and the teacher cache
-# (cache.teacher) keeps the 4,000 frames' teacher outputs on disk (about 6.5 GB) so that a resumed run does not
+# (cache.teacher) keeps the 4,000 frames' teacher outputs on disk (about 6.8 GB) so that a resumed run does not
 # compute them again.
 # The loss is train_cpu.yaml's (contrastive, at the projected keypoints), so that the two schedules differ in the
 # data and the number of steps only. The global teacher (gem) is fitted on 2,000 of the sequences' training
@@ -27,7 +27,8 @@ train:
   batch_size: 2
   val_pairs: 64
   checkpoint_every: 100
-cache: {max_frames: 2048, teacher: true}  # ~1.6 MB a frame in memory; evicted frames load from the teacher cache
+cache: {max_frames: 1024, teacher: true}  # about 5.4 MB a frame in memory (11 GB held 2,048); an evicted frame
+                                          # is loaded from the teacher cache (a few ms), not computed again
 finetune:
   global_model_path: pretrain
   epochs: 2

@@ -20,7 +20,8 @@ target: a target is never its own source), as the paper fine-tunes on the test d
 from ``finetune.init`` (a checkpoint) or from the pretraining of the same run; each stage writes into its own
 folder ``OUTPUT/{pretrain,finetune}/``: ``checkpoint_last.pt``, ``checkpoint_best.pt`` (lowest validation
 loss), ``train_log.json`` (per-epoch train / validation losses), ``train_losses.png`` (those losses plotted per
-epoch, rewritten with the log: :mod:`hloc_rendernet.train_plot`) and ``global-teacher.npz``.
+epoch, with the projected descriptors' validation loss in the local loss's terms where there is one, rewritten
+with the log: :mod:`hloc_rendernet.train_plot`) and ``global-teacher.npz``.
 
 Global teacher. ``teachers.global`` names a :class:`~hloc_rendernet.teachers.global_descriptors.GlobalModel`
 (``gem`` by default: GeM over XFeat's dense map + PCA whitening; ``vlad`` also works). It is loaded from
@@ -367,12 +368,21 @@ def _device(conf: dict) -> torch.device:
     return torch.device(d)
 
 
-def _write_log(path: Path, log: dict):
+def local_reference(loss_conf: dict) -> Optional[str]:
+    """The log key of the projected descriptors' loss in the local loss's own terms (RenderNet_L unchanged), or
+    None where there is none (the cell loss)."""
+    if loss_conf["local_at"] != "keypoints":
+        return None
+    return "local_projected_contrastive" if loss_conf["keypoint_loss"] == "contrastive" else "local_projected"
+
+
+def _write_log(path: Path, log: dict, reference: Optional[str] = None):
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(log, indent=1))
     tmp.replace(path)
     if log.get("epochs"):
-        plot_losses(log["epochs"], path.with_name(LOSS_PLOT), f"{log.get('stage', '')}: losses per epoch")
+        plot_losses(log["epochs"], path.with_name(LOSS_PLOT), f"{log.get('stage', '')}: losses per epoch",
+                    reference=f"val_{reference}" if reference else None)
 
 
 def _mean(sums: dict) -> dict:
@@ -512,6 +522,7 @@ def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: 
         names["global_fitted_on"] = gm.fitted_on
         n = frames.record(int(train_targets[0]))["dense"].shape[0]
         render_image = arch == "render_image"
+        reference = None if render_image else local_reference(conf["loss"])  # drawn beside val_local
         model = _stage_model(stage, conf, n, local_teacher, gm, state, init_ckpt, init, render_image)
         model = model.to(device).train()
         opt = torch.optim.Adam(_trainable(model), lr=float(sc["lr"]),
@@ -601,13 +612,13 @@ def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: 
                     best = val["total"]
                     checkpoint(stage_dir / BEST)
                 checkpoint()
-                _write_log(stage_dir / LOG, log)
+                _write_log(stage_dir / LOG, log, reference)
             elif step % int(conf["train"]["checkpoint_every"]) == 0 or step == stop:
                 checkpoint()
         bar.close()
         if not ckpt_path.exists() or (state is not None and step == int(state["step"])):
             checkpoint()
-        _write_log(stage_dir / LOG, log)
+        _write_log(stage_dir / LOG, log, reference)
         return ckpt_path
     finally:
         frames.close()  # the frames computed since the teacher cache's last write are written

@@ -14,13 +14,20 @@ LOSS_CURVES = (("train_total", (40, 40, 40), False), ("val_total", (40, 40, 40),
                ("train_local", (30, 30, 200), False), ("val_local", (30, 30, 200), True))
 
 
-def plot_losses(epochs: list[dict], path: Path, title: str = "losses per epoch", size=(720, 420)) -> Path:
+REFERENCE_COLOUR = (60, 150, 60)  # the projected descriptors' validation loss (``reference``), dashed
+
+
+def plot_losses(epochs: list[dict], path: Path, title: str = "losses per epoch", size=(720, 420),
+                reference: str | None = None) -> Path:
     """A PNG (W, H = size) of the train and validation losses (total, global, local) over the epochs of a stage's
-    log (its ``epochs`` entries); curves absent from the log are left out. Written atomically; returns path."""
+    log (its ``epochs`` entries); curves absent from the log are left out. reference: the log key of a curve drawn
+    beside them (train draws the projected descriptors' validation loss in the local loss's terms: RenderNet_L
+    helps where val_local falls below it). Written atomically; returns path."""
     W, H = size
     left, right, top, bottom = 70, 170, 36, 40
     img = np.full((H, W, 3), 255, np.uint8)
-    curves = [(k, c, d, np.array([e.get(k, np.nan) for e in epochs], np.float64)) for k, c, d in LOSS_CURVES]
+    keys = LOSS_CURVES + (((reference, REFERENCE_COLOUR, True),) if reference else ())
+    curves = [(k, c, d, np.array([e.get(k, np.nan) for e in epochs], np.float64)) for k, c, d in keys]
     curves = [cv for cv in curves if np.isfinite(cv[3]).any()]
     vals = np.concatenate([v[np.isfinite(v)] for *_, v in curves]) if curves else np.zeros(1)
     lo, hi = float(vals.min()), float(vals.max())
@@ -57,7 +64,8 @@ def plot_losses(epochs: list[dict], path: Path, title: str = "losses per epoch",
         y = top + 14 + 20 * j
         for x0 in ((W - right + 12, W - right + 20, W - right + 28) if dashed else (W - right + 12,)):
             cv2.line(img, (x0, y - 4), (x0 + (6 if dashed else 24), y - 4), colour, 2, cv2.LINE_AA)
-        cv2.putText(img, key, (W - right + 42, y), font, 0.42, black, 1, cv2.LINE_AA)
+        label = "val_projected" if key == reference else key  # the legend's width
+        cv2.putText(img, label, (W - right + 42, y), font, 0.42, black, 1, cv2.LINE_AA)
     ok, data = cv2.imencode(".png", img)
     if not ok:
         raise RuntimeError(f"could not encode the loss plot {path}")

@@ -211,6 +211,15 @@ def test_loss_plot_draws_the_curves_of_the_log(tmp_path):
     assert red.sum() > 200 and blue.sum() == 0
     one = cv2.imread(str(plot_losses(epochs[:1], tmp_path / "one.png")))  # one epoch: points, no error
     assert one is not None
+    green = lambda im: (im[..., 1] > 120) & (im[..., 0] < 100) & (im[..., 2] < 100)  # noqa: E731
+    assert green(img).sum() == 0
+    ref = [{**e, "val_local_projected_contrastive": 3.4} for e in epochs]
+    with_ref = cv2.imread(str(plot_losses(ref, tmp_path / "ref.png", reference="val_local_projected_contrastive")))
+    assert green(with_ref).sum() > 100  # the projected descriptors' loss, drawn beside val_local
+    assert T.local_reference({"local_at": "keypoints", "keypoint_loss": "contrastive"}) == \
+        "local_projected_contrastive"
+    assert T.local_reference({"local_at": "keypoints", "keypoint_loss": "distance"}) == "local_projected"
+    assert T.local_reference({"local_at": "cells", "keypoint_loss": "distance"}) is None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -229,11 +229,12 @@ def main(conf: dict, image_dir: Path, export_dir: Path | None = None, db_list=No
     global_path.parent.mkdir(parents=True, exist_ok=True)
     if global_path.exists():  # refuse a file not ours before any work
         provenance.check_owned(global_path, "extract_global", "global features file")
+    fixed = load_fixed(conf, model_path) if fixed_model is not None else None  # a wrong file: refused before any work
 
     inputs = _inputs(conf, image_dir, export_dir, names, local_features)
     used_features = inputs.path if isinstance(inputs, H5Inputs) else None
-    if fixed_model is not None:
-        model, raw, refitted = load_fixed(conf, model_path), {}, False
+    if fixed is not None:
+        model, raw, refitted = fixed, {}, False
         logger.info("Applying the fixed %s model %s (fitted on %s).", model.kind, model_path, model.fitted_on or "?")
     else:
         model, raw, refitted = load_or_fit(conf, model_path, _FirstN(inputs, len(db_names)), overwrite,

@@ -241,6 +241,9 @@ def test_extract_global_applies_a_fixed_model_fitted_elsewhere(dataset, features
     with pytest.raises(FileNotFoundError, match="fixed global model not found: .*nowhere.npz"):
         extract_global.main(conf, root, global_path=tmp_path / "g.h5", db_list=db, local_features=features,
                             fixed_model=tmp_path / "nowhere.npz")
+    with pytest.raises(FileNotFoundError, match="nowhere.npz"):  # refused before VLAD's features are extracted
+        extract_global.main(conf, root, tmp_path / "nowork", db_list=db, fixed_model=tmp_path / "nowhere.npz")
+    assert not list((tmp_path / "nowork").glob("feats-*.h5"))
     corrupt = tmp_path / "corrupt.npz"
     corrupt.write_bytes(b"not an npz")
     with pytest.raises(ValueError, match="corrupt.npz cannot be read"):

@@ -627,6 +627,9 @@ def train_stage(stage: str, conf: dict, stage_dir: Path, local_teacher, device: 
 # conf keys that do not change what the steps compute: a run may be resumed with other values of these
 RESUME_FREE = (("train", "max_steps"), ("train", "num_threads"), ("train", "progress"), ("train", "checkpoint_every"),
                ("cache", "max_frames"), ("cache", "teacher"), ("cache", "dir"))
+# keys added after run folders were recorded, at the value that trains as before: left out of the record at that
+# value, so that a folder recorded before the key existed still resumes
+NEUTRAL_DEFAULTS = ((("loss", "distance_weight"), 0.0),)
 RUN_CONF = "train_conf.yaml"
 # what a stage writes into its folder, deleted when a run starts over; and its TEACHER_CACHE folder, which is not:
 # it holds the teachers' outputs, checked against its own record (teacher_cache) when a stage opens it
@@ -639,6 +642,9 @@ def run_record(conf: dict) -> dict:
     kept = copy.deepcopy(conf)
     for section, key in RESUME_FREE:
         kept.get(section, {}).pop(key, None)
+    for (section, key), neutral in NEUTRAL_DEFAULTS:
+        if kept.get(section, {}).get(key) == neutral:
+            kept[section].pop(key)
     files = {"finetune.init": conf["finetune"]["init"], "finetune.global_model_path":
              conf["finetune"]["global_model_path"], "teachers.global.model_path": conf["teachers"]["global"].get(
                  "model_path")}

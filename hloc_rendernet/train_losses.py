@@ -25,7 +25,11 @@ map, while the database samples its change at keypoints and adds it to d_proj, a
 sees. ``loss.keypoint_loss: contrastive`` replaces the distance by a symmetric InfoNCE over the target's
 keypoints (:func:`keypoint_contrastive`, ``loss.temperature``): each revised descriptor must be nearer its own
 teacher descriptor than the other keypoints' ones, the decision nearest-neighbour matching makes; it then also
-logs ``local_distance`` and ``local_projected_contrastive``. Every batch with projected keypoints also logs
+logs ``local_distance`` and ``local_projected_contrastive``. ``loss.distance_weight`` w > 0 adds w times the
+keypoint distance to the InfoNCE (``local`` = contrastive + w * distance, and ``local_projected_contrastive`` the
+same sum for d_proj): InfoNCE alone only ranks a keypoint's teacher descriptor against the *target's* other
+keypoints, so the revised descriptors may drift from the teacher's as a whole, which matching against another
+image's teacher descriptors (a real query) does not forgive. Every batch with projected keypoints also logs
 ``local_projected``, the same keypoint distance for d_proj itself (RenderNet_L unchanged): the revision helps
 where ``local`` at keypoints falls below it. ``confs/train_cpu.yaml`` (the pipelines' conf) trains the
 contrastive keypoint loss; :data:`default_conf` (the training conf's ``loss`` section) and
@@ -72,6 +76,7 @@ default_conf = {"global_weight": 1.0, "local_weight": 1.0, "mask_dilation": 1, "
                 "keypoint_form": "keypoint_correction",  # for "keypoints": build_virtual_db's local_descriptors
                 "keypoint_loss": "distance",  # for "keypoints": "distance" (|| d - t ||^2) or "contrastive"
                 "temperature": 0.05,     # of the contrastive loss's softmax over the target's keypoints
+                "distance_weight": 0.0,  # for "contrastive": + this weight x the keypoint distance (0: InfoNCE only)
                 "image_weight": 1.0, "feature_weight": 0.1}  # the last two: RenderImageNet only
 
 
@@ -128,10 +133,16 @@ def distillation_loss(pred: dict, batch: dict, conf: dict) -> dict:
             loc = keypoint_distance(revised, target, valid)
         else:
             loc = keypoint_contrastive(revised, target, valid, conf["temperature"])
+            distance = keypoint_distance(revised, target, valid)
+            if float(conf["distance_weight"]) > 0:  # keeps the revised descriptors near the teacher's
+                loc = loc + float(conf["distance_weight"]) * distance
             with torch.no_grad():  # the reference in the loss's own terms, and the distance it trades
                 out["local_projected_contrastive"] = keypoint_contrastive(projected, target, valid,
                                                                           conf["temperature"])
-                out["local_distance"] = keypoint_distance(revised, target, valid)
+                if float(conf["distance_weight"]) > 0:
+                    out["local_projected_contrastive"] = (out["local_projected_contrastive"]
+                                                          + float(conf["distance_weight"]) * out["local_projected"])
+            out["local_distance"] = distance.detach()
     else:
         loc = pred["dense_descriptors"].float().sum() * 0.0  # no projected keypoint in the batch: no local term
     total = conf["global_weight"] * g + conf["local_weight"] * loc

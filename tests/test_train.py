@@ -1,5 +1,6 @@
 """Distillation training: the loss falls on a fixed batch, checkpoints, exact resume, fine-tuning sources, teachers."""
 
+import copy
 import json
 
 import cv2
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from hloc_rendernet import provenance
 from hloc_rendernet import train as T
 from hloc_rendernet import train_data as D
 from hloc_rendernet import train_losses as L
@@ -114,6 +116,34 @@ def test_keypoint_contrastive_ranks_the_own_teacher_descriptor_and_ignores_paddi
     padded = noisy.clone()
     padded[1, :, 7:] = torch.randn(16, 3, generator=g)  # padding keypoints change nothing
     assert L.keypoint_contrastive(padded, target, valid, 0.05) == pytest.approx(float(own))
+
+
+def test_contrastive_loss_with_a_distance_term():
+    g = torch.Generator().manual_seed(1)
+    valid = torch.ones(2, 10, dtype=torch.bool)
+    base = {**L.default_conf, "local_at": "keypoints", "keypoint_loss": "contrastive"}
+    kp = torch.rand(2, 10, 2, generator=g) * 100 + 10
+    dense = torch.randn(2, 16, 16, 16, generator=g)
+    batch = {"kp": kp, "kp_valid": valid, "kp_image_size": torch.tensor([[128, 128]] * 2), "target_dense": dense,
+             "kp_descriptors": torch.randn(2, 16, 10, generator=g), "target_global": torch.zeros(2, 4),
+             "features": torch.zeros(2, 16, 16, 16), "feature_mask": torch.zeros(2, 1, 16, 16)}
+    pred = {"global_descriptor": torch.zeros(2, 4), "dense_descriptors": torch.randn(2, 16, 16, 16, generator=g)}
+    plain = L.distillation_loss(pred, batch, base)
+    weighted = L.distillation_loss(pred, batch, {**base, "distance_weight": 2.0})
+    # local = InfoNCE + w * distance, and the projected reference in the same terms
+    assert float(weighted["local"]) == pytest.approx(float(plain["local"]) + 2.0 * float(plain["local_distance"]))
+    assert float(weighted["local_projected_contrastive"]) == pytest.approx(
+        float(plain["local_projected_contrastive"]) + 2.0 * float(plain["local_projected"]))
+
+
+def test_a_neutral_new_loss_key_keeps_old_run_records():
+    conf = T.load_conf({"loss": {"local_at": "keypoints", "keypoint_loss": "contrastive"}})
+    assert conf["loss"]["distance_weight"] == 0.0
+    old = copy.deepcopy(conf)
+    del old["loss"]["distance_weight"]  # a run folder recorded before the key existed
+    assert provenance.same(T.run_record(old), T.run_record(conf))
+    other = T.load_conf({"loss": {"local_at": "keypoints", "keypoint_loss": "contrastive", "distance_weight": 1.0}})
+    assert not provenance.same(T.run_record(other), T.run_record(conf))
 
 
 @pytest.mark.slow

@@ -36,6 +36,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from .compat import check_teachers, reference_group
 from .conf import merge_conf
 from .geometry import reprojection_inliers, scale_camera
 from .match_features import confs as match_confs
@@ -87,6 +88,11 @@ class PoseRefiner:
                                         f"{checkpoint}")
             self.net, ckpt = load_model(checkpoint)
             self.net = self.net.to(self.device).eval()
+            # RenderNet_L revises the sources' descriptors read from features: they must be its teacher's, as the
+            # query's descriptors it is matched with are (build_virtual_db's check, the global one aside)
+            fref = reference_group(Path(features), "local features file", ("keypoints", "descriptors"))
+            check_teachers(ckpt, self.checkpoint, Path(features), fref, None, None, self.net.conf,
+                           check_global=False)
         self.render_conf = {**((ckpt.get("conf") or {}).get("render") or {}), **conf["render"]}
         provider_conf = {k: conf[k] for k in ("num_sources", "max_distance", "min_cos", "angle_weight",
                                               "source_cache", "source_resize_max")}

@@ -118,6 +118,18 @@ def test_pose_refinement_brings_a_perturbed_pose_back(env, va):
     assert not logs2[0]["kept"] and np.array_equal(T2, start) and inl2 == 10**6
 
 
+def test_pose_refinement_refuses_another_teachers_checkpoint(env, va, tmp_path):
+    """A checkpoint trained with another local teacher than the features file's: a clear error naming both, and
+    the projected mode (no checkpoint) is not checked."""
+    torch.manual_seed(0)
+    net = RenderNet({"descriptor_dim": 64, "global_dim": 8})
+    other = save_checkpoint(tmp_path / "superpoint-net.pt", net, {"model": net.conf},
+                            {"local": "superpoint", "global": "gem"})
+    with pytest.raises(ValueError, match=r"Teacher mismatch.*superpoint-net.pt.*'superpoint'.*xfeat"):
+        PoseRefiner(env["dataset"], va["feats"], other)
+    PoseRefiner(env["dataset"], va["feats"], None, {"describe": "projected"})
+
+
 def _pooled_at(T: np.ndarray, camera: dict, n: int, seed: int = 0) -> dict:
     """n exact 2D-3D correspondences of a camera at T (points 2 - 6 m in front of it), as localize pools them."""
     rng = np.random.default_rng(seed)

@@ -40,10 +40,9 @@ from . import logger
 from .io import FormatError, open_h5
 from .rendernet import whitening_head
 from .teachers.global_descriptors import GlobalModel
+from .teachers.local_teachers import teacher_dims, teacher_of_dim
 
-LOCAL_TEACHER_DIMS = {"xfeat": 64, "superpoint": 256, "superpoint_inloc": 256, "superpoint_aachen": 256,
-                      "superpoint_max": 256}
-DIM_TO_LOCAL_TEACHER = {64: "xfeat", 256: "superpoint"}
+LOCAL_TEACHER_DIMS = teacher_dims()  # the local teachers' interface: teachers/local_teachers.py
 
 
 def reference_group(path: Path, what: str, keys) -> dict:
@@ -90,7 +89,7 @@ def local_teacher_of(features_ref: dict) -> tuple[Optional[str], int]:
     dim = int(features_ref["shapes"]["descriptors"][0])
     name = features_ref["root_attrs"].get("local_teacher")
     name = name.decode() if isinstance(name, bytes) else name
-    return (str(name) if name is not None else DIM_TO_LOCAL_TEACHER.get(dim)), dim
+    return (str(name) if name is not None else teacher_of_dim(dim)), dim
 
 
 def check_teachers(ckpt: dict, ckpt_path: Path, features: Path, features_ref: dict, global_model: GlobalModel,

@@ -77,6 +77,7 @@ from torch import nn
 from . import logger
 from .io import load_torch_file
 from .teachers.base_model import BaseModel
+from .teachers.local_teachers import XFEAT, descriptor_head
 from .teachers.xfeat import sample_dense_descriptors
 
 CHECKPOINT_FORMAT = "hloc_rendernet.rendernet"
@@ -481,12 +482,8 @@ class RenderNet(BaseModel):
 
 def xfeat_descriptor_head(xfeat) -> nn.Conv2d:
     """XFeat's last descriptor layer (``block_fusion[2]``, a 64 -> 64 1 x 1 conv) from our XFeat teacher
-    or a kornia ``XFeatModel``."""
-    net = getattr(xfeat, "net", xfeat)
-    head = net.block_fusion[-1]
-    if not isinstance(head, nn.Conv2d):
-        raise TypeError(f"unexpected XFeat descriptor head {type(head).__name__}")
-    return head
+    or a kornia ``XFeatModel`` (:func:`teachers.local_teachers.descriptor_head` of XFeat's spec)."""
+    return descriptor_head(xfeat, XFEAT)
 
 
 def whitening_head(global_model) -> tuple[torch.Tensor, torch.Tensor]:

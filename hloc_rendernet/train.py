@@ -101,7 +101,9 @@ from . import logger, provenance, teacher_cache
 from .conf import merge_conf
 from .extract_global import names_tag
 from .render_image_net import RenderImageNet
-from .rendernet import RenderNet, load_checkpoint, save_checkpoint, whitening_head, xfeat_descriptor_head
+from .rendernet import RenderNet, load_checkpoint, save_checkpoint, whitening_head
+from .teachers.local_teachers import LOCAL_TEACHERS, descriptor_head
+from .teachers.local_teachers import local_teacher as teacher_spec
 from .teachers import get_model
 from .teachers.global_descriptors import GlobalModel
 from .train_data import FrameSet, _inloc_frames, _scannet_frames, make_batch, neighbour_candidates, sample_sources
@@ -349,7 +351,8 @@ def build_model(conf: dict, local_teacher, gm: GlobalModel, descriptor_dim: int)
 def init_heads(conf: dict, model: RenderNet, local_teacher, gm: GlobalModel, local_only: bool = False):
     if not conf["init_heads"]:
         return
-    local = xfeat_descriptor_head(local_teacher) if conf["teachers"]["local"]["name"] == "xfeat" else None
+    name = conf["teachers"]["local"]["name"]
+    local = descriptor_head(local_teacher, teacher_spec(name)) if name in LOCAL_TEACHERS else None
     glob = None
     if not local_only and gm.kind == "gem" and model.conf["global_head_dim"] == gm.projection.shape[1] \
             and not model.conf["residual_global"]:

@@ -9,6 +9,8 @@ from skimage import data
 from hloc_rendernet.extract_features import resize_image
 from hloc_rendernet.teachers import MODELS, get_model
 from hloc_rendernet.teachers.global_descriptors import GeM, GlobalModel, gem, kmeans, vlad
+from hloc_rendernet.teachers.local_teachers import (LocalTeacher, descriptor_head, local_teacher,
+                                                   sample_superpoint_descriptors, teacher_of_dim)
 from hloc_rendernet.teachers.matchers import LighterGlue, NearestNeighbor
 from hloc_rendernet.teachers.xfeat import XFeat, network_size, sample_dense_descriptors
 
@@ -268,3 +270,48 @@ def test_global_teacher_models_apply_a_fitted_model(kind, retrieval_inputs, tmp_
     other = "vlad" if kind == "gem" else "gem"
     with pytest.raises(ValueError, match=f"not '{other}'"):
         get_model(other)({"model_path": str(path)})
+
+
+def test_xfeat_spec_describes_xfeat(xfeat):
+    """The local-teacher interface's XFeat entry is what XFeat does: its dense map's size and dimension, its
+    sampler (the one that reproduces its sparse descriptors), its descriptor head."""
+    spec = local_teacher("xfeat")
+    assert spec.sampler is sample_dense_descriptors and spec.network_size is network_size
+    image = torch.rand(1, 3, 150, 200, generator=torch.Generator().manual_seed(0))
+    pred = xfeat({"image": image})  # the fixture's XFeat writes its dense map
+    assert tuple(pred["dense_descriptors"].shape[1:]) == (spec.descriptor_dim, *spec.map_size(150, 200))
+    assert descriptor_head(xfeat, spec) is xfeat.net.block_fusion[2]
+    assert local_teacher("superpoint_inloc") is local_teacher("superpoint")
+    assert teacher_of_dim(64) == "xfeat" and teacher_of_dim(256) == "superpoint" and teacher_of_dim(128) is None
+    with pytest.raises(ValueError, match="unknown local teacher 'sift'.*xfeat"):
+        local_teacher("sift")
+    with pytest.raises(TypeError, match="descriptor head"):
+        descriptor_head(torch.nn.Sequential(torch.nn.Conv2d(64, 32, 1)), LocalTeacher(
+            "x", 64, 8, network_size, sample_dense_descriptors, "", head="0"))
+
+
+@pytest.mark.parametrize("fix_sampling", [False, True])
+def test_superpoint_sampler_follows_superpoint_cell_positions(fix_sampling):
+    """SuperPoint's sampler against its published definition: the original maps pixel x to the normalised
+    coordinate ((x - s/2 + 0.5) / (w s - s/2 - 0.5)) * 2 - 1 with align_corners=True, hloc's fix_sampling to
+    ((x + 0.5) / (w s)) * 2 - 1 with align_corners=False; and at a cell's own pixel position the descriptor is the
+    cell's (normalised)."""
+    g = torch.Generator().manual_seed(0)
+    dense = torch.randn(2, 256, 6, 9, generator=g)  # a 72 x 48 input
+    kp = torch.rand(2, 50, 2, generator=g) * torch.tensor([71.0, 47.0])
+    got = sample_superpoint_descriptors(dense, kp, (72, 48), fix_sampling=fix_sampling)
+    s, w, h = 8, 9, 6
+    if fix_sampling:
+        norm = (kp + 0.5) / torch.tensor([w * s, h * s]) * 2 - 1
+    else:
+        norm = (kp - s / 2 + 0.5) / torch.tensor([w * s - s / 2 - 0.5, h * s - s / 2 - 0.5]) * 2 - 1
+    ref = torch.nn.functional.grid_sample(dense, norm[:, None], mode="bilinear", align_corners=not fix_sampling)
+    ref = torch.nn.functional.normalize(ref[:, :, 0], dim=1)
+    assert got.shape == (2, 256, 50)
+    assert torch.allclose(got, ref, atol=1e-5)
+    # cell (2, 4) (row, column) at its pixel position
+    x, y = (4 * (w * s - s / 2 - 0.5) / (w - 1) + 3.5, 2 * (h * s - s / 2 - 0.5) / (h - 1) + 3.5) \
+        if not fix_sampling else (4 * s + 3.5, 2 * s + 3.5)
+    one = sample_superpoint_descriptors(dense, torch.tensor([[[x, y]]] * 2), (72, 48), fix_sampling=fix_sampling)
+    assert torch.allclose(one[..., 0], torch.nn.functional.normalize(dense[:, :, 2, 4], dim=1), atol=1e-5)
+    assert local_teacher("superpoint").map_size(48, 72) == (6, 9)

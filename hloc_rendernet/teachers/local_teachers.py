@@ -1,0 +1,132 @@
+"""The local-teacher interface: what RenderNet needs to know of a local feature extractor, in one place.
+
+RenderNet projects a teacher's *dense descriptor map* from real views into a virtual one and revises it; the
+virtual view's sparse descriptors are then sampled from that map at projected keypoints, and must be comparable
+with the descriptors the teacher's own extractor wrote for real images. So a teacher is described by:
+
+- ``descriptor_dim`` n: the channels of its dense map and the size of its sparse descriptors;
+- ``stride`` s: one cell of the map covers s x s pixels of the network's input;
+- ``network_size(H, W)`` -> (H', W'): the size the network sees an (H, W) image at, the map being
+  (n, H' / s, W' / s) (XFeat resizes to sides rounded down to multiples of 32; SuperPoint runs at the size given
+  and floors, H' // 8);
+- ``sampler(dense, keypoints, image_size)`` -> (B, n, N) unit descriptors: how the extractor samples its sparse
+  descriptors from the map, for keypoints in pixels of an image of size ``image_size`` (W, H) whose map ``dense``
+  (B, n, h, w) is: XFeat's bicubic with its own coordinate scaling (:func:`teachers.xfeat.sample_dense_descriptors`),
+  SuperPoint's bilinear on its 1/8 map (:func:`sample_superpoint_descriptors`, both of hloc's conventions);
+- its keypoint convention: every teacher here reports (x, y) pixels with the centre of the top-left pixel at (0, 0)
+  (hloc's), in the image the extractor was given;
+- ``head``: the name of the extractor's last descriptor layer (a 1 x 1 conv n -> n), which RenderNet_L's ``head``
+  copies and freezes (``init_heads``), or None where there is none to copy.
+
+A checkpoint names its teacher (``teachers.local``); :func:`local_teacher` resolves that name, and hloc's conf
+names of the same network (``superpoint_inloc``, ...), to its spec. The dense map of a spec is what the extractor
+writes as ``dense_descriptors`` (XFeat with ``dense: true``) or what its network computes before sampling.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import torch
+import torch.nn.functional as F
+
+from .xfeat import network_size as xfeat_network_size
+from .xfeat import sample_dense_descriptors as xfeat_sampler
+
+KEYPOINT_CONVENTION = "(x, y) pixels of the extractor's input image, the centre of the top-left pixel at (0, 0)"
+
+
+@dataclass(frozen=True)
+class LocalTeacher:
+    """One local teacher's interface (see the module docstring)."""
+
+    name: str
+    descriptor_dim: int
+    stride: int
+    network_size: Callable[[int, int], tuple[int, int]]
+    sampler: Callable[[torch.Tensor, torch.Tensor, object], torch.Tensor]
+    sampling: str                  # in words, for errors and docs
+    head: Optional[str] = None
+    aliases: tuple = ()
+    keypoints: str = KEYPOINT_CONVENTION
+
+    def map_size(self, height: int, width: int) -> tuple[int, int]:
+        """(h, w) of the dense map of an (height, width) image."""
+        H, W = self.network_size(height, width)
+        return H // self.stride, W // self.stride
+
+
+def _as_sizes(image_size, batch: int, device) -> torch.Tensor:
+    return torch.as_tensor(image_size, dtype=torch.float32, device=device).reshape(-1, 2).expand(batch, 2)
+
+
+def sample_superpoint_descriptors(dense: torch.Tensor, keypoints: torch.Tensor, image_size,
+                                  fix_sampling: bool = False) -> torch.Tensor:
+    """SuperPoint's sparse descriptors from its 1/8 map: bilinear, then L2-normalised.
+
+    dense (B, n, h, w), the map of a network input of size image_size (W, H) (SuperPoint runs at the size it is
+    given: h = H // 8); keypoints (B, N, 2) (x, y) pixels of that input. A map cell c covers pixels 8c .. 8c + 7.
+    ``fix_sampling`` False is the original SuperPoint's (hloc's ``superpoint`` default): the map's first and
+    last cells are put at pixels 3.5 and 8w - 1 and interpolated between (x -> (x - 3.5) (w - 1) / (8w - 4.5));
+    True is hloc's ``fix_sampling``: each cell at its centre, 8c + 3.5 (x -> (x + 0.5) / 8 - 0.5). Either way the
+    map is zero-padded beyond its border cells (grid_sample's default). Returns (B, n, N).
+    """
+    B, n, h, w = dense.shape
+    s = 8
+    kp = keypoints.float()
+    cells = dense.new_tensor([w, h], dtype=torch.float32)
+    if fix_sampling:
+        u = (kp + 0.5) / s - 0.5
+    else:
+        u = (kp - s / 2 + 0.5) * (cells - 1) / (cells * s - s / 2 - 0.5)
+    grid = (u + 0.5) / cells * 2 - 1  # align_corners=False coordinates of the cell positions u
+    desc = F.grid_sample(dense.float(), grid[:, None], mode="bilinear", align_corners=False)  # (B, n, 1, N)
+    return F.normalize(desc[:, :, 0], dim=1)
+
+
+def _superpoint_network_size(height: int, width: int) -> tuple[int, int]:
+    return height, width
+
+
+XFEAT = LocalTeacher("xfeat", 64, 8, xfeat_network_size, xfeat_sampler,
+                     "bicubic on the L2-normalised map, XFeat's coordinate scaling, L2-normalised again",
+                     head="block_fusion.2")
+SUPERPOINT = LocalTeacher("superpoint", 256, 8, _superpoint_network_size, sample_superpoint_descriptors,
+                          "bilinear on the 1/8 map (SuperPoint's original cell positions), L2-normalised",
+                          head="convDb", aliases=("superpoint_inloc", "superpoint_aachen", "superpoint_max"))
+LOCAL_TEACHERS = {t.name: t for t in (XFEAT, SUPERPOINT)}
+_BY_ALIAS = {a: t for t in LOCAL_TEACHERS.values() for a in (t.name, *t.aliases)}
+
+
+def descriptor_head(model, spec: LocalTeacher) -> Optional[torch.nn.Conv2d]:
+    """The extractor's last descriptor layer (``spec.head``, an n -> n 1 x 1 conv) from our teacher model (or its
+    ``net``), None when the spec names none; TypeError when the module is not such a conv."""
+    if spec.head is None:
+        return None
+    net = getattr(model, "net", model)
+    head = net.get_submodule(spec.head)
+    n = spec.descriptor_dim
+    if not (isinstance(head, torch.nn.Conv2d) and head.kernel_size == (1, 1) and head.in_channels == n
+            and head.out_channels == n):
+        raise TypeError(f"{spec.name}'s descriptor head {spec.head!r} is a {head!r}, not a {n} -> {n} 1 x 1 conv")
+    return head
+
+
+def local_teacher(name: str) -> LocalTeacher:
+    """The spec of a teacher by its name or an hloc conf name of it; ValueError naming the known ones."""
+    try:
+        return _BY_ALIAS[str(name)]
+    except KeyError:
+        raise ValueError(f"unknown local teacher {name!r}: known {sorted(_BY_ALIAS)}") from None
+
+
+def teacher_dims() -> dict[str, int]:
+    """{name or alias: descriptor dimension} of every known teacher."""
+    return {a: t.descriptor_dim for a, t in _BY_ALIAS.items()}
+
+
+def teacher_of_dim(dim: int) -> Optional[str]:
+    """The name of the one known teacher with descriptors of this dimension, None if none or several."""
+    names = [t.name for t in LOCAL_TEACHERS.values() if t.descriptor_dim == int(dim)]
+    return names[0] if len(names) == 1 else None

@@ -77,7 +77,7 @@ from torch import nn
 from . import logger
 from .io import load_torch_file
 from .teachers.base_model import BaseModel
-from .teachers.local_teachers import XFEAT, descriptor_head
+from .teachers.local_teachers import XFEAT, descriptor_head, local_teacher, teacher_dims
 from .teachers.xfeat import sample_dense_descriptors
 
 CHECKPOINT_FORMAT = "hloc_rendernet.rendernet"
@@ -633,6 +633,9 @@ def load_model(path, expected_teachers=None, map_location="cpu") -> tuple[Render
     ckpt = load_checkpoint(path, expected_teachers, map_location)
     model = RenderNet(ckpt["model_conf"])
     model.load_state_dict(ckpt["model"])
+    teachers = ckpt.get("teachers") if isinstance(ckpt.get("teachers"), dict) else {}
+    if teachers.get("local") is not None and str(teachers["local"]) in teacher_dims():
+        model.sampler = local_teacher(teachers["local"]).sampler  # the virtual views sample as the teacher does
     for name in ckpt.get("frozen", []):
         model._freeze(name)
     return model.eval(), ckpt

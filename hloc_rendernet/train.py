@@ -102,7 +102,8 @@ from .conf import merge_conf
 from .extract_global import names_tag
 from .render_image_net import RenderImageNet
 from .rendernet import RenderNet, load_checkpoint, save_checkpoint, whitening_head
-from .teachers.local_teachers import LOCAL_TEACHERS, descriptor_head
+from .render import default_conf as render_defaults
+from .teachers.local_teachers import descriptor_head, teacher_dims
 from .teachers.local_teachers import local_teacher as teacher_spec
 from .teachers import get_model
 from .teachers.global_descriptors import GlobalModel
@@ -345,14 +346,29 @@ def build_model(conf: dict, local_teacher, gm: GlobalModel, descriptor_dim: int)
     if gm.kind == "gem" and "global_head_dim" not in conf["model"]:
         mconf["global_head_dim"] = gm.projection.shape[1]  # the teacher's shape: the whitening fits the FC
     model = RenderNet(mconf)
+    name = conf["teachers"]["local"]["name"]
+    if name in teacher_dims():  # RenderNet samples its map as the teacher samples its own
+        model.sampler = teacher_spec(name).sampler
     return model
+
+
+def with_teacher_grid(conf: dict) -> dict:
+    """conf with the render's ``feature_grid`` of the local teacher's map (teachers/local_teachers.py) where its
+    ``render`` section sets none; XFeat's is the render's default, so an XFeat conf (and its run record) is
+    unchanged."""
+    name = conf["teachers"]["local"]["name"]
+    if name in teacher_dims() and "feature_grid" not in conf["render"]:
+        grid = teacher_spec(name).grid
+        if grid != render_defaults["feature_grid"]:
+            conf = {**conf, "render": {**conf["render"], "feature_grid": grid}}
+    return conf
 
 
 def init_heads(conf: dict, model: RenderNet, local_teacher, gm: GlobalModel, local_only: bool = False):
     if not conf["init_heads"]:
         return
     name = conf["teachers"]["local"]["name"]
-    local = descriptor_head(local_teacher, teacher_spec(name)) if name in LOCAL_TEACHERS else None
+    local = descriptor_head(local_teacher, teacher_spec(name)) if name in teacher_dims() else None
     glob = None
     if not local_only and gm.kind == "gem" and model.conf["global_head_dim"] == gm.projection.shape[1] \
             and not model.conf["residual_global"]:
@@ -706,7 +722,7 @@ def main(conf: dict, output_dir, resume: bool = False, finetune_dir=None, overwr
     Returns the last stage's ``checkpoint_last.pt``. An existing run folder of another conf is refused unless
     overwrite (see "Run folders" in the module docstring).
     """
-    conf = load_conf(conf)
+    conf = with_teacher_grid(load_conf(conf))
     if finetune_dir is not None:
         conf["finetune"]["dataset_dir"] = str(finetune_dir)
     output_dir = Path(output_dir)

@@ -15,7 +15,8 @@ sources do not cover, so keypoints at its border still get a learned descriptor)
 
 ``loss.local_at: keypoints`` trains the local descriptors in the form the virtual database uses them
 (``local_descriptors`` of build_virtual_db): at the target's projected keypoints k (at most
-``loss.max_keypoints``, the highest scores), with s() XFeat's sampler,
+``loss.max_keypoints``, the highest scores), with s() the teacher's sampler (XFeat's bicubic by default:
+:mod:`~hloc_rendernet.teachers.local_teachers`),
 
     local = mean_k || normalize(d_proj(k) + s(L)(k) - s(F_p)(k)) - s(D)(k) ||^2
 
@@ -62,6 +63,8 @@ gradient), the L1 over the valid pixels of I_p (``image_valid``) and the same L1
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 import torch.nn.functional as F
 
@@ -103,12 +106,13 @@ def keypoint_contrastive(descriptors: torch.Tensor, target: torch.Tensor, valid:
     return (rows + cols) / (2 * valid.sum().clamp(min=1))
 
 
-def distillation_loss(pred: dict, batch: dict, conf: dict) -> dict:
+def distillation_loss(pred: dict, batch: dict, conf: dict, sampler: Callable = sample_dense_descriptors) -> dict:
     """Global, local and total distillation losses (scalars) of RenderNet's outputs on a batch.
 
     global: mean over the batch of || G - g ||^2 (both L2-normalised); local (``local_at: cells``): || L - D ||^2
     summed over channels, averaged over the cells of :func:`_local_mask`, L and D L2-normalised per cell first
-    with ``normalize_local``; with ``local_at: keypoints`` see the module docstring. conf: the ``loss`` section.
+    with ``normalize_local``; with ``local_at: keypoints`` see the module docstring. conf: the ``loss`` section;
+    sampler: the local teacher's (teachers/local_teachers.py; the model's ``sampler``), XFeat's by default.
     """
     conf = {**default_conf, **(conf or {})}
     g = ((pred["global_descriptor"].float() - batch["target_global"].float()) ** 2).sum(-1).mean()
@@ -120,7 +124,7 @@ def distillation_loss(pred: dict, batch: dict, conf: dict) -> dict:
     has_keypoints = "kp" in batch and bool(batch["kp_valid"].any())
     if has_keypoints:
         kp, valid, size = batch["kp"], batch["kp_valid"], batch["kp_image_size"]
-        target = sample_dense_descriptors(batch["target_dense"].float(), kp, size)
+        target = sampler(batch["target_dense"].float(), kp, size)
         projected = F.normalize(batch["kp_descriptors"].float(), dim=1)
         out["local_projected"] = keypoint_distance(projected, target, valid)
     if conf["local_at"] == "cells":
@@ -128,7 +132,8 @@ def distillation_loss(pred: dict, batch: dict, conf: dict) -> dict:
                               _local_mask(batch, conf), conf["normalize_local"])
     elif has_keypoints:
         revised = keypoint_descriptors(pred["dense_descriptors"].float(), batch["features"].float(),
-                                       batch["feature_mask"].float(), projected, kp, size, conf["keypoint_form"])
+                                       batch["feature_mask"].float(), projected, kp, size, conf["keypoint_form"],
+                                       sampler)
         if conf["keypoint_loss"] == "distance":
             loc = keypoint_distance(revised, target, valid)
         else:
@@ -212,4 +217,4 @@ def forward_losses(model, batch: dict, conf: dict, use_amp: bool, render_image_t
         pred = model(batch)
         if render_image_teacher is not None:  # the teacher runs on the synthesised image: inside autocast too
             return render_image_loss(pred, batch, conf["loss"], render_image_teacher)
-    return distillation_loss(pred, batch, conf["loss"])
+    return distillation_loss(pred, batch, conf["loss"], getattr(model, "sampler", sample_dense_descriptors))

@@ -8,8 +8,8 @@ Sources
     A source view is a database view of the virtual view's floor: image, world XYZ (the dataset's), the
     keypoints, scores and descriptors of its group in features.h5 (so the projected descriptors are the real
     database's own) and the teacher's dense map: the group's ``dense_descriptors`` when it has one (the
-    ``xfeat-dense`` conf), else XFeat run on the image (resized to ``source_resize_max`` as extract_features
-    does). The sources of a view are those :func:`render.select_sources` qualifies, re-ranked by
+    ``xfeat-dense`` conf), else the file's local teacher (XFeat; ``teachers/local_teachers.py``) run on the image
+    (resized to ``source_resize_max`` as extract_features does). The sources of a view are those :func:`render.select_sources` qualifies, re-ranked by
     :func:`geometry.view_distance` (centre distance + ``angle_weight * (1 - cos)`` of the optical axes).
     SourceViews are kept in a small LRU cache (``source_cache``), views being ordered by scan.
 
@@ -36,7 +36,9 @@ from .io import open_h5
 from .render import SourceView, select_sources
 from .rendernet import KEYPOINT_FORMS, keypoint_descriptors, network_inputs
 from .teachers.global_descriptors import GlobalModel
-from .teachers.xfeat import XFeat, sample_dense_descriptors
+from .compat import local_teacher_of, reference_group
+from .teachers import get_model
+from .teachers.local_teachers import local_teacher
 
 # The keys of the sources and of RenderNet_L's descriptors: the defaults of build_virtual_db and pose_refinement
 # (each adds its own keys).
@@ -46,7 +48,7 @@ default_conf = {
     "min_cos": 0.5,             # cosine between optical axes a source needs
     "angle_weight": 2.0,        # ranking of the qualifying sources: distance + angle_weight * (1 - cos)
     "source_cache": 16,         # SourceViews kept in memory
-    "source_resize_max": 1024,  # XFeat's input size for a source's dense map when features.h5 has none
+    "source_resize_max": 1024,  # the teacher's input size for a source's dense map when features.h5 has none
     # RenderNet_L's descriptors (build_virtual_db's rendernet mode, pose_refinement's describe: rendernet):
     # 'keypoint_residual' = normalize(projected + s(L) - s(F_p)), s the teacher's sampler: RenderNet_L's change of
     # the map at the keypoint, applied to the source's own descriptor (an untrained residual RenderNet returns the
@@ -82,7 +84,7 @@ class SourceProvider:
         self.dataset, self.features, self.conf, self.device = dataset, Path(features), conf, device
         self.cache: collections.OrderedDict[str, SourceView] = collections.OrderedDict()
         self._floors: dict = {}
-        self._xfeat = None
+        self._teacher = None
 
     def candidates(self, floor) -> tuple[list[str], np.ndarray]:
         """(database names, cam_from_world (M, 4, 4)) of a floor (all floors when None)."""
@@ -109,9 +111,16 @@ class SourceProvider:
         return [names[i] for i in idx[np.argsort(score, kind="stable")][: int(c["num_sources"])]]
 
     def teacher(self):
-        if self._xfeat is None:
-            self._xfeat = XFeat({"dense": True, "max_keypoints": 1}).eval().to(self.device)
-        return self._xfeat
+        """The features file's local teacher (teachers/local_teachers.py), run for a source's dense map."""
+        if self._teacher is None:
+            name, _ = local_teacher_of(reference_group(self.features, "features file", ("keypoints", "descriptors")))
+            spec = local_teacher(name or "xfeat")
+            if spec.model is None:
+                raise ValueError(f"features file {self.features} holds {spec.name} descriptors without their dense "
+                                 f"maps, and no {spec.name} model is available here to compute them: extract the "
+                                 "database with the teacher's dense maps (dense_descriptors)")
+            self._teacher = get_model(spec.model)({"dense": True, "max_keypoints": 1}).eval().to(self.device)
+        return self._teacher
 
     def get(self, name: str) -> SourceView:
         if name in self.cache:
@@ -155,8 +164,8 @@ class Describer:
         self.teacher = None
         if mode == "render_image":
             tconf = dict(conf["teacher"])
-            tconf.pop("name", None)
-            self.teacher = XFeat({**tconf, "dense": True}).eval().to(device)
+            self.sampler = local_teacher(tconf["name"]).sampler
+            self.teacher = get_model(tconf.pop("name"))({**tconf, "dense": True}).eval().to(device)
 
     def _global_from_net(self, g: torch.Tensor) -> np.ndarray:
         g = g.detach().double().cpu().numpy()
@@ -199,7 +208,7 @@ class Describer:
             image = F.interpolate(image, (H, W), mode="bilinear", align_corners=False)
         pred = self.teacher({"image": image})
         dense = pred["dense_descriptors"]
-        desc = sample_dense_descriptors(dense, kp, size)[0]
+        desc = self.sampler(dense, kp, size)[0]
         if gm.kind == "vlad":
             raw = gm.aggregate(pred["descriptors"][0][:, pred["scores"][0] > 0].cpu().numpy())
         else:

@@ -15,6 +15,8 @@ with the descriptors the teacher's own extractor wrote for real images. So a tea
   SuperPoint's bilinear on its 1/8 map (:func:`sample_superpoint_descriptors`, both of hloc's conventions);
 - its keypoint convention: every teacher here reports (x, y) pixels with the centre of the top-left pixel at (0, 0)
   (hloc's), in the image the extractor was given;
+- ``grid``: the render's ``feature_grid`` that lays F_p out as the map is (``xfeat`` or ``floor``), and ``model``
+  the :func:`~hloc_rendernet.teachers.get_model` name that runs the extractor here (with ``dense: true``);
 - ``head``: the name of the extractor's last descriptor layer (a 1 x 1 conv n -> n), which RenderNet_L's ``head``
   copies and freezes (``init_heads``), or None where there is none to copy.
 
@@ -47,6 +49,9 @@ class LocalTeacher:
     network_size: Callable[[int, int], tuple[int, int]]
     sampler: Callable[[torch.Tensor, torch.Tensor, object], torch.Tensor]
     sampling: str                  # in words, for errors and docs
+    grid: str = "floor"            # the render's feature_grid for this map: 'xfeat' (sides rounded down to
+                                   #   multiples of 32) or 'floor' (H // stride): render.feature_grid_size
+    model: Optional[str] = None    # the teachers.get_model name that runs it here (None: none available)
     head: Optional[str] = None
     aliases: tuple = ()
     keypoints: str = KEYPOINT_CONVENTION
@@ -91,7 +96,7 @@ def _superpoint_network_size(height: int, width: int) -> tuple[int, int]:
 
 XFEAT = LocalTeacher("xfeat", 64, 8, xfeat_network_size, xfeat_sampler,
                      "bicubic on the L2-normalised map, XFeat's coordinate scaling, L2-normalised again",
-                     head="block_fusion.2")
+                     grid="xfeat", model="xfeat", head="block_fusion.2")
 SUPERPOINT = LocalTeacher("superpoint", 256, 8, _superpoint_network_size, sample_superpoint_descriptors,
                           "bilinear on the 1/8 map (SuperPoint's original cell positions), L2-normalised",
                           head="convDb", aliases=("superpoint_inloc", "superpoint_aachen", "superpoint_max"))
@@ -111,6 +116,11 @@ def descriptor_head(model, spec: LocalTeacher) -> Optional[torch.nn.Conv2d]:
             and head.out_channels == n):
         raise TypeError(f"{spec.name}'s descriptor head {spec.head!r} is a {head!r}, not a {n} -> {n} 1 x 1 conv")
     return head
+
+
+def sampler_of(name: Optional[str]) -> Callable:
+    """The sampler of the teacher named ``name`` (XFeat's when None: the default teacher)."""
+    return XFEAT.sampler if name is None else local_teacher(name).sampler
 
 
 def local_teacher(name: str) -> LocalTeacher:

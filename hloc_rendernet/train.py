@@ -736,8 +736,11 @@ def main(conf: dict, output_dir, resume: bool = False, finetune_dir=None, overwr
         torch.set_num_threads(int(conf["train"]["num_threads"]))
     device = _device(conf)
     provenance.write_text(output_dir / RUN_CONF, yaml.safe_dump(conf, sort_keys=False), record)
-    lconf = {**conf["teachers"]["local"], "dense": True, "normalize_dense": False}
-    local_teacher = get_model(lconf["name"])(lconf).eval().to(device)
+    lconf = {**conf["teachers"]["local"], "dense": True}
+    teacher_class = get_model(lconf["name"])
+    if "normalize_dense" in teacher_class.default_conf:  # XFeat's raw map (a stand-in's is unit per cell)
+        lconf["normalize_dense"] = False
+    local_teacher = teacher_class(lconf).eval().to(device)
     local_teacher.requires_grad_(False)  # frozen (RenderImageNet's feature loss differentiates through it)
     last = Path(conf["finetune"]["init"]) if conf["finetune"]["init"] else None
     for stage in stages:

@@ -9,8 +9,9 @@ Sources
     keypoints, scores and descriptors of its group in features.h5 (so the projected descriptors are the real
     database's own) and the teacher's dense map: the group's ``dense_descriptors`` when it has one (the
     ``xfeat-dense`` conf), else the file's local teacher (XFeat; ``teachers/local_teachers.py``) run on the image
-    (resized to ``source_resize_max`` as extract_features does). The sources of a view are those :func:`render.select_sources` qualifies, re-ranked by
-    :func:`geometry.view_distance` (centre distance + ``angle_weight * (1 - cos)`` of the optical axes).
+    (resized to ``source_resize_max`` as extract_features does). The sources of a view are those
+    :func:`render.select_sources` qualifies, re-ranked by :func:`geometry.view_distance` (centre distance +
+    ``angle_weight * (1 - cos)`` of the optical axes).
     SourceViews are kept in a small LRU cache (``source_cache``), views being ordered by scan.
 
 Descriptors

@@ -14,6 +14,7 @@ from .base_model import BaseModel
 
 MODELS = {
     "xfeat": "xfeat.XFeat",
+    "superpoint_standin": "superpoint_standin.SuperPointStandIn",
     "nearest_neighbor": "matchers.NearestNeighbor",
     "NN": "matchers.NearestNeighbor",
     "lighterglue": "matchers.LighterGlue",

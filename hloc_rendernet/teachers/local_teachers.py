@@ -55,6 +55,7 @@ class LocalTeacher:
     head: Optional[str] = None
     aliases: tuple = ()
     keypoints: str = KEYPOINT_CONVENTION
+    stand_in: bool = False         # a test network with the interface of a real one (never inferred from a file)
 
     def map_size(self, height: int, width: int) -> tuple[int, int]:
         """(h, w) of the dense map of an (height, width) image."""
@@ -99,8 +100,13 @@ XFEAT = LocalTeacher("xfeat", 64, 8, xfeat_network_size, xfeat_sampler,
                      grid="xfeat", model="xfeat", head="block_fusion.2")
 SUPERPOINT = LocalTeacher("superpoint", 256, 8, _superpoint_network_size, sample_superpoint_descriptors,
                           "bilinear on the 1/8 map (SuperPoint's original cell positions), L2-normalised",
-                          head="convDb", aliases=("superpoint_inloc", "superpoint_aachen", "superpoint_max"))
-LOCAL_TEACHERS = {t.name: t for t in (XFEAT, SUPERPOINT)}
+                          grid="floor", head="convDb",
+                          aliases=("superpoint_inloc", "superpoint_aachen", "superpoint_max"))
+# SuperPoint's interface with fixed random weights (teachers/superpoint_standin.py): the offline test of the path
+SUPERPOINT_STANDIN = LocalTeacher("superpoint_standin", 256, 8, _superpoint_network_size,
+                                  sample_superpoint_descriptors, SUPERPOINT.sampling, grid="floor",
+                                  model="superpoint_standin", head="convDb", stand_in=True)
+LOCAL_TEACHERS = {t.name: t for t in (XFEAT, SUPERPOINT, SUPERPOINT_STANDIN)}
 _BY_ALIAS = {a: t for t in LOCAL_TEACHERS.values() for a in (t.name, *t.aliases)}
 
 
@@ -138,5 +144,5 @@ def teacher_dims() -> dict[str, int]:
 
 def teacher_of_dim(dim: int) -> Optional[str]:
     """The name of the one known teacher with descriptors of this dimension, None if none or several."""
-    names = [t.name for t in LOCAL_TEACHERS.values() if t.descriptor_dim == int(dim)]
+    names = [t.name for t in LOCAL_TEACHERS.values() if t.descriptor_dim == int(dim) and not t.stand_in]
     return names[0] if len(names) == 1 else None

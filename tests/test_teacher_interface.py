@@ -1,0 +1,102 @@
+"""RenderNet with another local teacher than XFeat: the SuperPoint stand-in (SuperPoint's interface, fixed random
+weights) through training, the virtual database, localization with VA and pose refinement, on the tiny preset."""
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from hloc_rendernet import build_virtual_db as B
+from hloc_rendernet import extract_features, extract_global, io, localize, match_features
+from hloc_rendernet import train as T
+from hloc_rendernet.datasets.inloc import parse_cutout_name
+from hloc_rendernet.geometry import pose_error
+from hloc_rendernet.pose_refinement import PoseRefiner
+from hloc_rendernet.teachers import get_model
+from hloc_rendernet.teachers.local_teachers import local_teacher, sample_superpoint_descriptors
+from conftest import TruePoses
+
+STANDIN = {"name": "superpoint_standin", "max_keypoints": 512}
+
+
+def test_standin_has_superpoint_interface():
+    model = get_model("superpoint_standin")({**STANDIN, "dense": True}).eval()
+    image = torch.rand(2, 3, 100, 140, generator=torch.Generator().manual_seed(0))
+    pred = model({"image": image})
+    spec = local_teacher("superpoint_standin")
+    assert pred["dense_descriptors"].shape == (2, 256, *spec.map_size(100, 140)) == (2, 256, 12, 17)
+    valid = pred["scores"] > 0
+    assert valid.sum(1).min() > 20 and pred["descriptors"].shape[1] == spec.descriptor_dim
+    kp = pred["keypoints"]
+    assert torch.equal(kp[valid], kp[valid].round()) and (kp[valid] >= 4).all()  # integer pixels, borders removed
+    sampled = sample_superpoint_descriptors(pred["dense_descriptors"], kp.clamp(min=0), (140, 100))
+    assert (sampled - pred["descriptors"]).abs().amax(1)[valid].max() < 1e-5  # the sparse ones are the map's
+    again = get_model("superpoint_standin")({**STANDIN, "dense": True}).eval()({"image": image})
+    assert torch.equal(again["descriptors"], pred["descriptors"])  # fixed weights: the same outputs anywhere
+    assert local_teacher("superpoint_standin").stand_in and local_teacher("superpoint").model is None
+
+
+@pytest.mark.slow
+def test_superpoint_standin_trains_builds_localizes_and_refines(tiny, env, tmp_path):
+    dataset = TruePoses(tiny)
+    db = [n for n in dataset.database_names(["DUC1"]) if parse_cutout_name(n).pitch == 0]
+    conf = {"output": "feats-standin", "model": {**STANDIN, "dense": True},
+            "preprocessing": {"grayscale": False, "resize_max": 160}}
+    feats = extract_features.main(conf, tiny, feature_path=tmp_path / "feats.h5", image_list=db)
+    vlad = {"output": "global-feats", "model": {"name": "vlad", "num_words": 8, "kmeans_iters": 5, "pca_dim": 32}}
+    glob = extract_global.main(vlad, tiny, db_list=db, local_features=feats, global_path=tmp_path / "global.h5")
+
+    # train a few steps with the stand-in as the local teacher
+    tconf = {"data": {"scannet_dir": str(tiny / "scannet"), "image_size": [160, 120], "val_split": "frames",
+                      "num_sources": 3},
+             "teachers": {"local": STANDIN},
+             "train": {"epochs": 1, "pairs_per_epoch": 4, "batch_size": 2, "val_pairs": 2, "progress": False}}
+    ckpt_path = T.main(tconf, tmp_path / "train")
+    ckpt = torch.load(ckpt_path, weights_only=True)
+    assert ckpt["teachers"]["local"] == "superpoint_standin" and ckpt["model_conf"]["descriptor_dim"] == 256
+    assert ckpt["conf"]["render"]["feature_grid"] == "floor"  # the teacher's grid, recorded for the builders
+    teacher = get_model("superpoint_standin")(STANDIN)
+    assert torch.equal(ckpt["model"]["head.weight"], teacher.convDb.weight) and "head" in ckpt["frozen"]
+
+    # the virtual database: a view at a cutout's exact pose
+    cutout = db[2]
+    camera, T_true, _ = dataset.cutout_pose(cutout)
+    name = "virtual/DUC1/000/DUC_virtual_000_at_cutout.jpg"
+    view = {"name": name, "camera": camera, "cam_from_world": T_true, "floor": "DUC1", "scan": "000"}
+    geo = B.main(None, feats, glob, ckpt_path, tmp_path / "out", dataset=dataset, views=[view],
+                 conf={"validate": False, "global_descriptor": "teacher"})
+    with h5py.File(feats, "r") as fd:
+        assert fd[name]["descriptors"].shape[0] == 256 and fd[name]["keypoints"].shape[0] > 20
+        assert fd[name]["descriptors"].dtype == fd[db[0]]["descriptors"].dtype
+    # ... and an XFeat features file refuses the stand-in's checkpoint, naming both teachers
+    xfeats = tmp_path / "xfeat-feats.h5"
+    xfeats.write_bytes((env["clean"] / "feats.h5").read_bytes())
+    with pytest.raises(ValueError, match=r"Teacher mismatch.*superpoint_standin.*xfeat"):
+        B.main(None, xfeats, env["clean"] / "global-feats.h5", ckpt_path, tmp_path / "xout", dataset=env["dataset"],
+               views=env["views"][:1], conf={"validate": False, "global_descriptor": "teacher"})
+
+    # localization with VA: the cutout's own features as the query, its retrieved view the virtual one
+    pairs = tmp_path / "pairs.txt"
+    io.write_pairs(pairs, [(cutout, name)])
+    matches = match_features.main(match_features.confs["NN-mutual"], pairs, feats, matches=tmp_path / "m.h5")
+    db3d = localize.Database3D(dataset.world_xyz, geo)
+    with h5py.File(feats, "r") as ff, h5py.File(matches, "r") as fm:
+        log = localize.localize_query(cutout, camera, [name], db3d, ff, fm, {**localize.confs["inloc"],
+                                                                             "skip_matches": 0})
+    db3d.close()
+    assert log["success"] and log["num_virtual_inliers"] == log["num_inliers"] > 20
+    dt, dr = pose_error(log["cam_from_world"], T_true)
+    assert dt < 0.1 and dr < 2.0, (dt, dr)
+
+    # pose refinement from a perturbed pose, RenderNet_L of the stand-in's checkpoint
+    refiner = PoseRefiner(dataset, feats, ckpt_path, {"rounds": 1})
+    start = np.array(T_true, np.float64)
+    start[:3, :3] = Rotation.from_rotvec([0.0, np.deg2rad(2.0), 0.0]).as_matrix() @ start[:3, :3]
+    start[:3, 3] += [0.15, 0.0, 0.0]
+    no_pooled = {"points2d": np.zeros((0, 2)), "points3d": np.zeros((0, 3)), "max_error": 4.0}
+    refined, inliers, logs = refiner.refine(io.read_features(feats, cutout), camera, start, 0, "DUC1",
+                                            localize.estimate_pose, localize.confs["inloc"], no_pooled)
+    assert logs[0]["kept"] and inliers > 20, logs
+    dt, dr = pose_error(refined, T_true)
+    assert dt < 0.1 and dr < 2.0, (dt, dr, logs)

@@ -34,7 +34,27 @@ def test_standin_has_superpoint_interface():
     assert (sampled - pred["descriptors"]).abs().amax(1)[valid].max() < 1e-5  # the sparse ones are the map's
     again = get_model("superpoint_standin")({**STANDIN, "dense": True}).eval()({"image": image})
     assert torch.equal(again["descriptors"], pred["descriptors"])  # fixed weights: the same outputs anywhere
-    assert local_teacher("superpoint_standin").stand_in and local_teacher("superpoint").model is None
+    assert local_teacher("superpoint_standin").stand_in and local_teacher("superpoint_inloc").model == "superpoint"
+
+
+def test_superpoint_loads_weights_of_its_layout(tmp_path):
+    """SuperPoint with a weights file of SuperPoint's layer names (here the stand-in's, saved) gives the stand-in's
+    outputs; without hloc's third-party SuperPoint and no weights given, a clear error and no download."""
+    standin = get_model("superpoint_standin")(STANDIN).eval()
+    path = tmp_path / "superpoint_v1.pth"
+    torch.save(standin.state_dict(), path)
+    assert {"conv1a.weight", "conv4b.bias", "convPb.weight", "convDb.weight"} <= set(standin.state_dict())
+    real = get_model("superpoint")({"max_keypoints": 512, "weights": str(path)}).eval()
+    image = torch.rand(1, 3, 96, 128, generator=torch.Generator().manual_seed(1))
+    a, b = standin({"image": image}), real({"image": image})
+    assert torch.equal(a["keypoints"], b["keypoints"]) and torch.equal(a["descriptors"], b["descriptors"])
+    try:
+        import SuperGluePretrainedNetwork  # noqa: F401
+    except ImportError:
+        with pytest.raises(FileNotFoundError, match="SuperGluePretrainedNetwork.*weights"):
+            get_model("superpoint")({})
+    with pytest.raises(FileNotFoundError, match="nope.pth"):
+        get_model("superpoint")({"weights": str(tmp_path / "nope.pth")})
 
 
 @pytest.mark.slow

@@ -14,7 +14,8 @@ from .base_model import BaseModel
 
 MODELS = {
     "xfeat": "xfeat.XFeat",
-    "superpoint_standin": "superpoint_standin.SuperPointStandIn",
+    "superpoint": "superpoint.SuperPoint",
+    "superpoint_standin": "superpoint.SuperPointStandIn",
     "nearest_neighbor": "matchers.NearestNeighbor",
     "NN": "matchers.NearestNeighbor",
     "lighterglue": "matchers.LighterGlue",

@@ -100,9 +100,9 @@ XFEAT = LocalTeacher("xfeat", 64, 8, xfeat_network_size, xfeat_sampler,
                      grid="xfeat", model="xfeat", head="block_fusion.2")
 SUPERPOINT = LocalTeacher("superpoint", 256, 8, _superpoint_network_size, sample_superpoint_descriptors,
                           "bilinear on the 1/8 map (SuperPoint's original cell positions), L2-normalised",
-                          grid="floor", head="convDb",
+                          grid="floor", model="superpoint", head="convDb",
                           aliases=("superpoint_inloc", "superpoint_aachen", "superpoint_max"))
-# SuperPoint's interface with fixed random weights (teachers/superpoint_standin.py): the offline test of the path
+# SuperPoint with fixed random weights (teachers/superpoint.py): the offline test of the path
 SUPERPOINT_STANDIN = LocalTeacher("superpoint_standin", 256, 8, _superpoint_network_size,
                                   sample_superpoint_descriptors, SUPERPOINT.sampling, grid="floor",
                                   model="superpoint_standin", head="convDb", stand_in=True)

@@ -1,6 +1,7 @@
 """SuperPoint as a local teacher (the paper's), and a stand-in with its interface and fixed random weights.
 
-:class:`SuperPoint` is SuperPoint's published network (DeTone et al., 2018): a grey-scale input at the size given,
+:class:`SuperPoint` is SuperPoint's published network (DeTone et al., 2018): a grey-scale input at the size given
+(an RGB one converted with OpenCV's weights, as hloc reads ``grayscale: true``),
 a VGG-like encoder (``conv1a`` ... ``conv4b``, 64 - 64 - 128 - 128 channels, 2 x 2 max-pools after the first three
 pairs: a map of (H // 8, W // 8) cells), a detector head (``convPa``, ``convPb``: 65 channels, 64 pixels of a cell
 + "no keypoint") and a descriptor head (``convDa``, ``convDb``: 256 channels, the map L2-normalised per cell;
@@ -29,6 +30,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from kornia.color import rgb_to_grayscale
 from kornia.geometry.subpix import nms2d
 from torch import nn
 
@@ -58,9 +60,9 @@ def hloc_weights_path() -> Path:
 
 
 class SuperPoint(BaseModel):
-    """Input ``image`` (B, C, H, W) in [0, 1] (channels averaged). Output ``keypoints`` (B, N, 2), ``scores`` (B, N)
-    descending (padding: score 0, keypoint -1), ``descriptors`` (B, 256, N) unit; with ``dense``,
-    ``dense_descriptors`` (B, 256, H // 8, W // 8) unit per cell."""
+    """Input ``image`` (B, 1 or 3, H, W) in [0, 1] (RGB to grey with OpenCV's weights). Output ``keypoints``
+    (B, N, 2), ``scores`` (B, N) descending (padding: score 0, keypoint -1), ``descriptors`` (B, 256, N) unit; with
+    ``dense``, ``dense_descriptors`` (B, 256, H // 8, W // 8) unit per cell."""
 
     default_conf = {"max_keypoints": 1024, "detection_threshold": 0.005, "nms_radius": 4, "remove_borders": 4,
                     "dense": False, "weights": None, "seed": 0}
@@ -91,7 +93,11 @@ class SuperPoint(BaseModel):
         (H, W)) of an image (B, C, H, W)."""
         if image.dim() != 4:
             raise ValueError(f"SuperPoint expects an image (B, C, H, W), got shape {tuple(image.shape)}")
-        x = image.float().mean(1, keepdim=True)
+        x = image.float()
+        if x.shape[1] == 3:  # as hloc reads a grey-scale image (OpenCV's luma weights)
+            x = rgb_to_grayscale(x)
+        elif x.shape[1] != 1:
+            raise ValueError(f"SuperPoint expects 1 or 3 channels, got {x.shape[1]}")
         for k, (name, _, _) in enumerate(ENCODER):
             x = F.relu(getattr(self, name)(x))
             if k in (1, 3, 5):

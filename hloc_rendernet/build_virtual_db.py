@@ -337,7 +337,7 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
     logger.info("Virtual views: %d in all, %d already built (skipped), %d to build in mode %r.",
                 total, skipped_done, len(todo), mode)
 
-    provider = SourceProvider(dataset, features, conf, device)
+    provider = SourceProvider(dataset, features, conf, device, local_teacher)
     describer = Describer(mode, net, gmodel, target, conf, device)
     ck_name = str(checkpoint) if checkpoint is not None else ""
     written, few, t0 = 0, [], time.perf_counter()

@@ -96,7 +96,8 @@ class PoseRefiner:
         self.render_conf = {**((ckpt.get("conf") or {}).get("render") or {}), **conf["render"]}
         provider_conf = {k: conf[k] for k in ("num_sources", "max_distance", "min_cos", "angle_weight",
                                               "source_cache", "source_resize_max")}
-        self.provider = SourceProvider(dataset, features, provider_conf, self.device)
+        teachers = ckpt.get("teachers") if isinstance(ckpt.get("teachers"), dict) else {}
+        self.provider = SourceProvider(dataset, features, provider_conf, self.device, teachers.get("local"))
         mconf = match_confs[conf["matcher"]]["model"]
         self.matcher = get_model(mconf["name"])(mconf).eval().to(self.device)
 

@@ -81,8 +81,10 @@ def rendernet_local_descriptors(net, pred: dict, rendered: dict, keypoints: torc
 class SourceProvider:
     """SourceViews of database names (LRU-cached) and the candidate poses of each floor."""
 
-    def __init__(self, dataset, features: Path, conf: dict, device):
+    def __init__(self, dataset, features: Path, conf: dict, device, teacher: Optional[str] = None):
+        """teacher: the local teacher's name (a checkpoint's ``teachers.local``); None: the features file's."""
         self.dataset, self.features, self.conf, self.device = dataset, Path(features), conf, device
+        self.teacher_name = teacher
         self.cache: collections.OrderedDict[str, SourceView] = collections.OrderedDict()
         self._floors: dict = {}
         self._teacher = None
@@ -114,7 +116,8 @@ class SourceProvider:
     def teacher(self):
         """The features file's local teacher (teachers/local_teachers.py), run for a source's dense map."""
         if self._teacher is None:
-            name, _ = local_teacher_of(reference_group(self.features, "features file", ("keypoints", "descriptors")))
+            name = self.teacher_name or local_teacher_of(
+                reference_group(self.features, "features file", ("keypoints", "descriptors")))[0]
             spec = local_teacher(name or "xfeat")
             if spec.model is None:
                 raise ValueError(f"features file {self.features} holds {spec.name} descriptors without their dense "

@@ -15,6 +15,8 @@ from hloc_rendernet.geometry import pose_error
 from hloc_rendernet.pose_refinement import PoseRefiner
 from hloc_rendernet.teachers import get_model
 from hloc_rendernet.teachers.local_teachers import local_teacher, sample_superpoint_descriptors
+from hloc_rendernet.teachers.superpoint import SuperPointStandIn
+from hloc_rendernet.virtual_sources import SourceProvider
 from conftest import TruePoses
 
 STANDIN = {"name": "superpoint_standin", "max_keypoints": 512}
@@ -35,6 +37,9 @@ def test_standin_has_superpoint_interface():
     again = get_model("superpoint_standin")({**STANDIN, "dense": True}).eval()({"image": image})
     assert torch.equal(again["descriptors"], pred["descriptors"])  # fixed weights: the same outputs anywhere
     assert local_teacher("superpoint_standin").stand_in and local_teacher("superpoint_inloc").model == "superpoint"
+    # a source without a dense map in its features file gets it from the checkpoint's teacher
+    provider = SourceProvider(None, "unused.h5", {}, torch.device("cpu"), teacher="superpoint_standin")
+    assert isinstance(provider.teacher(), SuperPointStandIn)
 
 
 def test_superpoint_loads_weights_of_its_layout(tmp_path):

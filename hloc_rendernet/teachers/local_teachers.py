@@ -63,10 +63,6 @@ class LocalTeacher:
         return H // self.stride, W // self.stride
 
 
-def _as_sizes(image_size, batch: int, device) -> torch.Tensor:
-    return torch.as_tensor(image_size, dtype=torch.float32, device=device).reshape(-1, 2).expand(batch, 2)
-
-
 def sample_superpoint_descriptors(dense: torch.Tensor, keypoints: torch.Tensor, image_size,
                                   fix_sampling: bool = False) -> torch.Tensor:
     """SuperPoint's sparse descriptors from its 1/8 map: bilinear, then L2-normalised.
@@ -122,11 +118,6 @@ def descriptor_head(model, spec: LocalTeacher) -> Optional[torch.nn.Conv2d]:
             and head.out_channels == n):
         raise TypeError(f"{spec.name}'s descriptor head {spec.head!r} is a {head!r}, not a {n} -> {n} 1 x 1 conv")
     return head
-
-
-def sampler_of(name: Optional[str]) -> Callable:
-    """The sampler of the teacher named ``name`` (XFeat's when None: the default teacher)."""
-    return XFEAT.sampler if name is None else local_teacher(name).sampler
 
 
 def local_teacher(name: str) -> LocalTeacher:

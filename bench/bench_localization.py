@@ -102,6 +102,8 @@ class Clock:
 # The folder's files
 
 
+VA_PR_TARGET = 1.3  # the cost target of VA + PR against the Baseline, ratio of the medians (docs/cost.md)
+
 def _one(paths, what: str) -> Path:
     paths = sorted(paths)
     if len(paths) != 1:
@@ -379,8 +381,8 @@ def markdown(summary: dict, meta: dict) -> str:
                  f"'x Baseline': ratio of the medians. Paired (per-query) median ratios: {paired}; without the "
                  f"query's feature extraction (ratio of the medians): {no_extraction}."]
     if vapr is not None:
-        notes.append(f"Target VA + PR <= 1.5 x Baseline: {vapr['ratio_of_medians']:.2f} "
-                     f"({'met' if vapr['ratio_of_medians'] <= 1.5 else 'NOT met'}).")
+        notes.append(f"Target VA + PR <= {VA_PR_TARGET} x Baseline: {vapr['ratio_of_medians']:.2f} "
+                     f"({'met' if vapr['ratio_of_medians'] <= VA_PR_TARGET else 'NOT met'}).")
     notes.append("Localized: " + ", ".join(f"{n} {s['localized']}/{s['queries']}" for n, s in summary.items())
                  + f"; pairs per query (median): {pairs}.")
     if vapr is not None and "pr_refined" in vapr:

@@ -98,11 +98,12 @@ class Clock:
             self.t[name] += time.perf_counter() - start
 
 
+VA_PR_TARGET = 1.3  # the cost target of VA + PR against the Baseline, ratio of the medians (docs/cost.md)
+
+
 # ---------------------------------------------------------------------------------------------
 # The folder's files
 
-
-VA_PR_TARGET = 1.3  # the cost target of VA + PR against the Baseline, ratio of the medians (docs/cost.md)
 
 def _one(paths, what: str) -> Path:
     paths = sorted(paths)

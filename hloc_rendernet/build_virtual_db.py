@@ -86,7 +86,7 @@ from .datasets.inloc import InLocDataset
 from .io import FormatError, atomic_h5, list_h5_names, open_h5, require_file, write_group
 from .render import render
 from .render_image_net import load_render_image_net
-from .rendernet import load_checkpoint, load_model
+from .rendernet import checkpoint_teachers, load_checkpoint, load_model
 from .teachers.global_descriptors import GlobalModel
 from .virtual_sources import Describer, SourceProvider
 from .virtual_sources import default_conf as source_conf
@@ -299,7 +299,7 @@ def main(dataset_dir: Optional[Path], features: Path, global_features: Path, che
                         gmodel.kind)
     if net is not None:
         net = net.to(device).eval()
-    teacher_names = ckpt.get("teachers") if isinstance(ckpt.get("teachers"), dict) else {}
+    teacher_names = checkpoint_teachers(ckpt)
     local_teacher = teacher_names.get("local") or local_teacher_of(fref)[0]
     render_conf = {**((ckpt.get("conf") or {}).get("render") or {}), **conf["render"]}
 

@@ -38,7 +38,7 @@ import torch
 
 from . import logger
 from .io import FormatError, open_h5
-from .rendernet import whitening_head
+from .rendernet import checkpoint_teachers, whitening_head
 from .teachers.global_descriptors import GlobalModel
 from .teachers.local_teachers import teacher_dims, teacher_of_dim
 
@@ -126,7 +126,7 @@ def match_global_space(net, ckpt: dict, global_model: GlobalModel, global_model_
     k -> m fed by the pooled k-d feature, k = the whitening's input) the FC is swapped for the database's
     whitening (as fine-tuning does); otherwise ValueError (fine-tune against the database's global model).
     """
-    teachers = ckpt.get("teachers") if isinstance(ckpt.get("teachers"), dict) else {}
+    teachers = checkpoint_teachers(ckpt)
     trained_on, db_on = teachers.get("global_fitted_on"), global_model.fitted_on
     if not trained_on or not db_on or str(trained_on) == str(db_on):
         return

@@ -41,7 +41,7 @@ from .conf import merge_conf
 from .geometry import reprojection_inliers, scale_camera
 from .match_features import confs as match_confs
 from .render import render
-from .rendernet import load_model, network_inputs
+from .rendernet import checkpoint_teachers, load_model, network_inputs
 from .teachers import get_model
 from .virtual_sources import SourceProvider, rendernet_local_descriptors
 from .virtual_sources import default_conf as source_conf
@@ -96,8 +96,8 @@ class PoseRefiner:
         self.render_conf = {**((ckpt.get("conf") or {}).get("render") or {}), **conf["render"]}
         provider_conf = {k: conf[k] for k in ("num_sources", "max_distance", "min_cos", "angle_weight",
                                               "source_cache", "source_resize_max")}
-        teachers = ckpt.get("teachers") if isinstance(ckpt.get("teachers"), dict) else {}
-        self.provider = SourceProvider(dataset, features, provider_conf, self.device, teachers.get("local"))
+        self.provider = SourceProvider(dataset, features, provider_conf, self.device,
+                                       checkpoint_teachers(ckpt).get("local"))
         mconf = match_confs[conf["matcher"]]["model"]
         self.matcher = get_model(mconf["name"])(mconf).eval().to(self.device)
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -106,9 +106,8 @@ class SourceView:
     keypoints: (N, 2) teacher keypoints in pixels of ``image``, hloc convention.
     scores: (N,) keypoint scores.
     descriptors: (n, N) sparse descriptors, or None: then they are sampled from ``dense`` at the
-        keypoints with the teacher's own sampler when needed.
+        keypoints with the teacher's own sampler (XFeat's bicubic) when needed.
     name: the view's name (for messages and bookkeeping).
-    sampler: that sampler (teachers/local_teachers.py), None: XFeat's bicubic.
 
     Treat it as immutable: the first render caches the view's valid points, colours and cell points
     (about 30 MB for four 640 x 480 views), so that views reused across targets are not re-prepared;
@@ -124,7 +123,6 @@ class SourceView:
     scores: torch.Tensor
     descriptors: Optional[torch.Tensor] = None
     name: str = ""
-    sampler: Optional[Callable] = field(default=None, repr=False, compare=False)  # None: XFeat's
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self):
@@ -163,7 +161,7 @@ class SourceView:
                        descriptors=mv(self.descriptors), _cache={})
 
     def sparse_descriptors(self) -> torch.Tensor:
-        """(n, N) descriptors at the keypoints: the given ones, or the dense map sampled by the teacher's rule."""
+        """(n, N) descriptors at the keypoints: the given ones, or the dense map sampled by XFeat's rule."""
         if self.descriptors is not None:
             return self.descriptors
         if "descriptors" not in self._cache:
@@ -171,9 +169,8 @@ class SourceView:
             if len(self.keypoints) == 0:
                 self._cache["descriptors"] = self.dense.new_zeros((n, 0))
             else:
-                sampler = self.sampler or sample_dense_descriptors
-                self._cache["descriptors"] = sampler(self.dense[None].float(), self.keypoints[None].float(),
-                                                     self.size)[0]
+                self._cache["descriptors"] = sample_dense_descriptors(
+                    self.dense[None].float(), self.keypoints[None].float(), self.size)[0]
         return self._cache["descriptors"]
 
     @classmethod

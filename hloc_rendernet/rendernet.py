@@ -77,7 +77,7 @@ from torch import nn
 from . import logger
 from .io import load_torch_file
 from .teachers.base_model import BaseModel
-from .teachers.local_teachers import XFEAT, descriptor_head, local_teacher, teacher_dims
+from .teachers.local_teachers import XFEAT, descriptor_head, find_local_teacher
 from .teachers.xfeat import sample_dense_descriptors
 
 CHECKPOINT_FORMAT = "hloc_rendernet.rendernet"
@@ -628,14 +628,20 @@ def load_checkpoint(path, expected_teachers=None, map_location="cpu") -> dict:
     return ckpt
 
 
+def checkpoint_teachers(ckpt: dict) -> dict:
+    """A checkpoint's ``teachers`` dict ({"local": ..., "global": ..., ...}), {} when it has none."""
+    teachers = ckpt.get("teachers")
+    return teachers if isinstance(teachers, dict) else {}
+
+
 def load_model(path, expected_teachers=None, map_location="cpu") -> tuple[RenderNet, dict]:
     """(RenderNet in eval mode with the checkpoint's weights and frozen heads, the checkpoint dict)."""
     ckpt = load_checkpoint(path, expected_teachers, map_location)
     model = RenderNet(ckpt["model_conf"])
     model.load_state_dict(ckpt["model"])
-    teachers = ckpt.get("teachers") if isinstance(ckpt.get("teachers"), dict) else {}
-    if teachers.get("local") is not None and str(teachers["local"]) in teacher_dims():
-        model.sampler = local_teacher(teachers["local"]).sampler  # the virtual views sample as the teacher does
+    spec = find_local_teacher(checkpoint_teachers(ckpt).get("local"))
+    if spec is not None:
+        model.sampler = spec.sampler  # the virtual views sample as the teacher does
     for name in ckpt.get("frozen", []):
         model._freeze(name)
     return model.eval(), ckpt

@@ -103,8 +103,7 @@ from .extract_global import names_tag
 from .render_image_net import RenderImageNet
 from .rendernet import RenderNet, load_checkpoint, save_checkpoint, whitening_head
 from .render import default_conf as render_defaults
-from .teachers.local_teachers import descriptor_head, teacher_dims
-from .teachers.local_teachers import local_teacher as teacher_spec
+from .teachers.local_teachers import descriptor_head, find_local_teacher
 from .teachers import get_model
 from .teachers.global_descriptors import GlobalModel
 from .train_data import FrameSet, _inloc_frames, _scannet_frames, make_batch, neighbour_candidates, sample_sources
@@ -346,9 +345,9 @@ def build_model(conf: dict, local_teacher, gm: GlobalModel, descriptor_dim: int)
     if gm.kind == "gem" and "global_head_dim" not in conf["model"]:
         mconf["global_head_dim"] = gm.projection.shape[1]  # the teacher's shape: the whitening fits the FC
     model = RenderNet(mconf)
-    name = conf["teachers"]["local"]["name"]
-    if name in teacher_dims():  # RenderNet samples its map as the teacher samples its own
-        model.sampler = teacher_spec(name).sampler
+    spec = find_local_teacher(conf["teachers"]["local"]["name"])
+    if spec is not None:  # RenderNet samples its map as the teacher samples its own
+        model.sampler = spec.sampler
     return model
 
 
@@ -356,19 +355,17 @@ def with_teacher_grid(conf: dict) -> dict:
     """conf with the render's ``feature_grid`` of the local teacher's map (teachers/local_teachers.py) where its
     ``render`` section sets none; XFeat's is the render's default, so an XFeat conf (and its run record) is
     unchanged."""
-    name = conf["teachers"]["local"]["name"]
-    if name in teacher_dims() and "feature_grid" not in conf["render"]:
-        grid = teacher_spec(name).grid
-        if grid != render_defaults["feature_grid"]:
-            conf = {**conf, "render": {**conf["render"], "feature_grid": grid}}
+    spec = find_local_teacher(conf["teachers"]["local"]["name"])
+    if spec is not None and "feature_grid" not in conf["render"] and spec.grid != render_defaults["feature_grid"]:
+        conf = {**conf, "render": {**conf["render"], "feature_grid": spec.grid}}
     return conf
 
 
 def init_heads(conf: dict, model: RenderNet, local_teacher, gm: GlobalModel, local_only: bool = False):
     if not conf["init_heads"]:
         return
-    name = conf["teachers"]["local"]["name"]
-    local = descriptor_head(local_teacher, teacher_spec(name)) if name in teacher_dims() else None
+    spec = find_local_teacher(conf["teachers"]["local"]["name"])
+    local = descriptor_head(local_teacher, spec) if spec is not None else None
     glob = None
     if not local_only and gm.kind == "gem" and model.conf["global_head_dim"] == gm.projection.shape[1] \
             and not model.conf["residual_global"]:

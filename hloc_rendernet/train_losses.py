@@ -137,17 +137,15 @@ def distillation_loss(pred: dict, batch: dict, conf: dict, sampler: Callable = s
         if conf["keypoint_loss"] == "distance":
             loc = keypoint_distance(revised, target, valid)
         else:
+            w = float(conf["distance_weight"])  # > 0 keeps the revised descriptors near the teacher's
             loc = keypoint_contrastive(revised, target, valid, conf["temperature"])
-            distance = keypoint_distance(revised, target, valid)
-            if float(conf["distance_weight"]) > 0:  # keeps the revised descriptors near the teacher's
-                loc = loc + float(conf["distance_weight"]) * distance
+            with torch.set_grad_enabled(w > 0 and torch.is_grad_enabled()):  # a graph only where it is trained
+                distance = keypoint_distance(revised, target, valid)
             with torch.no_grad():  # the reference in the loss's own terms, and the distance it trades
-                out["local_projected_contrastive"] = keypoint_contrastive(projected, target, valid,
-                                                                          conf["temperature"])
-                if float(conf["distance_weight"]) > 0:
-                    out["local_projected_contrastive"] = (out["local_projected_contrastive"]
-                                                          + float(conf["distance_weight"]) * out["local_projected"])
-            out["local_distance"] = distance.detach()
+                reference = keypoint_contrastive(projected, target, valid, conf["temperature"])
+            if w > 0:
+                loc, reference = loc + w * distance, reference + w * out["local_projected"].detach()
+            out["local_projected_contrastive"], out["local_distance"] = reference, distance.detach()
     else:
         loc = pred["dense_descriptors"].float().sum() * 0.0  # no projected keypoint in the batch: no local term
     total = conf["global_weight"] * g + conf["local_weight"] * loc

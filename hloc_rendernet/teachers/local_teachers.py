@@ -128,6 +128,11 @@ def local_teacher(name: str) -> LocalTeacher:
         raise ValueError(f"unknown local teacher {name!r}: known {sorted(_BY_ALIAS)}") from None
 
 
+def find_local_teacher(name) -> Optional[LocalTeacher]:
+    """The spec of a teacher by its name or an hloc conf name of it, None when unknown (or None)."""
+    return _BY_ALIAS.get(str(name)) if name is not None else None
+
+
 def teacher_dims() -> dict[str, int]:
     """{name or alias: descriptor dimension} of every known teacher."""
     return {a: t.descriptor_dim for a, t in _BY_ALIAS.items()}

@@ -10,6 +10,7 @@ Tested with hloc 1.5 (commit c13273b) and pycolmap 4.2.1.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import pickle
 import types
@@ -76,6 +77,20 @@ class _SeededPycolmap(types.ModuleType):
         return options
 
 
+@contextlib.contextmanager
+def seeded_ransac(seed: int | None = 0):
+    """Within the block, hloc's localize_inloc runs pycolmap's RANSAC seeded with ``seed`` (None: unseeded, as
+    hloc leaves it): ``with seeded_ransac(0): localize_inloc.main(...)``."""
+    from hloc import localize_inloc
+    stock = localize_inloc.pycolmap
+    if seed is not None:
+        localize_inloc.pycolmap = _SeededPycolmap(stock, seed)
+    try:
+        yield
+    finally:
+        localize_inloc.pycolmap = stock
+
+
 def _carry(paths: list[Path], record: dict) -> bool:
     """Whether every one of ``paths`` exists and carries ``record`` (provenance)."""
     return all(p.exists() and provenance.same(provenance.read_record(p) or {}, record) for p in paths)
@@ -116,16 +131,12 @@ def _hloc_localize(dataset_dir, retrieval, features, matches, results, skip_matc
         return Path(results)
     reason = _inloc_camera_mismatch(dataset, list(parse_retrieval(retrieval)))
     if reason is None:
-        stock = localize_inloc.pycolmap
-        if conf["ransac_seed"] is not None:
-            localize_inloc.pycolmap = _SeededPycolmap(stock, conf["ransac_seed"])
         try:
-            localize_inloc.main(Path(dataset_dir), Path(retrieval), Path(features), Path(matches), Path(results),
-                                skip_matches=skip_matches)
+            with seeded_ransac(conf["ransac_seed"]):
+                localize_inloc.main(Path(dataset_dir), Path(retrieval), Path(features), Path(matches), Path(results),
+                                    skip_matches=skip_matches)
         except (AssertionError, TypeError, ValueError) as e:  # its failures on one query (see the docstring)
             reason = f"localize_inloc failed ({type(e).__name__}: {e})"
-        finally:
-            localize_inloc.pycolmap = stock
     if reason is not None:
         logger.warning("Stock localize_inloc not used: %s. Localizing with hloc_rendernet.localize instead.", reason)
         for p in written:  # absent or removed above: what is there now localize_inloc wrote before failing

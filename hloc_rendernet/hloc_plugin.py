@@ -9,8 +9,10 @@
 
 - models, as modules that hloc's ``dynamic_load(root, name)`` imports (``sys.modules`` entries and
   attributes of the package), each defining one subclass of hloc's ``BaseModel`` that wraps ours:
-  ``hloc.extractors.rendernet_xfeat`` (XFeat), ``hloc.extractors.rendernet_vlad`` /
-  ``rendernet_gem`` (XFeat + a global model fitted on the database, loaded from its ``-model.npz``),
+  ``hloc.extractors.rendernet_xfeat`` (XFeat), ``rendernet_superpoint_standin`` (SuperPoint's interface, fixed
+  random weights: the offline test of a SuperPoint-taught RenderNet), ``hloc.extractors.rendernet_vlad`` /
+  ``rendernet_gem`` (the local features' model, XFeat by default, + a global model fitted on the database,
+  loaded from its ``-model.npz``),
   ``hloc.matchers.rendernet_nearest_neighbor`` and ``hloc.matchers.rendernet_lighterglue``;
 - confs, under our own names (those of ``extract_features.confs``, ``extract_global.confs`` and
   ``match_features.confs``): ``xfeat``, ``xfeat-dense``, ``vlad``, ``gem`` in
@@ -126,15 +128,16 @@ def hloc_available() -> bool:
 # ----------------------------------------------------------------------------- our models for hloc
 
 class OfflineGlobal(BaseModel):
-    """XFeat + a global model fitted on the database (``extract_global``'s ``-model.npz``).
+    """A local model (XFeat by default) + a global model fitted on the database (``extract_global``'s ``-model.npz``).
 
     Input ``image`` (B, C, H, W) in [0, 1]; output ``global_descriptor`` (B, dim), L2-normalised.
-    ``xfeat``: the XFeat conf the model's inputs come from (for VLAD, that of the local features it
-    was fitted on); ``half_inputs``: round XFeat's outputs to float16 first, as a features file stores
-    them (so that the descriptor equals ``extract_global``'s from that file).
+    ``local``: the conf of our local model (``teachers.get_model`` name and keys) the model's inputs come from
+    (for VLAD, that of the local features it was fitted on); ``half_inputs``: round the local model's outputs to
+    float16 first, as a features file stores them (so that the descriptor equals ``extract_global``'s from that
+    file).
     """
 
-    default_conf = {"kind": None, "model_path": None, "xfeat": {}, "half_inputs": True}
+    default_conf = {"kind": None, "model_path": None, "local": {}, "half_inputs": True}  # local: XFeat by default
     required_inputs = ["image"]
 
     def _init(self, conf):
@@ -146,12 +149,13 @@ class OfflineGlobal(BaseModel):
         self.global_model = GlobalModel.load(conf["model_path"])
         if conf["kind"] is not None and self.global_model.kind != conf["kind"]:
             raise ValueError(f"{conf['model_path']} holds a {self.global_model.kind!r} model, not {conf['kind']!r}")
-        xconf = {k: v for k, v in conf["xfeat"].items() if k != "name"}
-        self.xfeat = get_model("xfeat")({**xconf, "dense": self.global_model.kind == "gem"})
+        local = {"name": "xfeat", **conf["local"]}
+        self.local = get_model(local["name"])({**{k: v for k, v in local.items() if k != "name"},
+                                               "dense": self.global_model.kind == "gem"})
 
     @torch.no_grad()
     def _forward(self, data):
-        pred = self.xfeat({"image": data["image"]})
+        pred = self.local({"image": data["image"]})
         if self.global_model.kind == "gem":
             inputs = list(pred["dense_descriptors"])
         else:  # drop the padding of a batch
@@ -165,6 +169,9 @@ class OfflineGlobal(BaseModel):
 # hloc module name -> (our class, conf defaults fixed by the module)
 EXTRACTORS: dict[str, tuple[Callable[[], type], dict]] = {
     "rendernet_xfeat": (lambda: get_model("xfeat"), {}),
+    # SuperPoint's interface with fixed random weights: the offline test of a SuperPoint-taught RenderNet in an hloc
+    # script (hloc's own "superpoint" extractor runs the real one)
+    "rendernet_superpoint_standin": (lambda: get_model("superpoint_standin"), {}),
     "rendernet_vlad": (lambda: OfflineGlobal, {"kind": "vlad"}),
     "rendernet_gem": (lambda: OfflineGlobal, {"kind": "gem"}),
 }
@@ -173,7 +180,8 @@ MATCHERS: dict[str, tuple[Callable[[], type], dict]] = {
     "rendernet_lighterglue": (lambda: get_model("lighterglue"), {}),
 }
 # our model names (teachers.get_model) -> the hloc module that wraps them
-MODEL_NAMES = {"xfeat": "rendernet_xfeat", "nearest_neighbor": "rendernet_nearest_neighbor",
+MODEL_NAMES = {"xfeat": "rendernet_xfeat", "superpoint_standin": "rendernet_superpoint_standin",
+               "nearest_neighbor": "rendernet_nearest_neighbor",
                "NN": "rendernet_nearest_neighbor", "lighterglue": "rendernet_lighterglue",
                "vlad": "rendernet_vlad", "gem": "rendernet_gem"}
 
@@ -255,14 +263,15 @@ def hloc_global_conf(conf: dict, local_conf: dict | None = None, model_path: Pat
     if local_conf is None:
         local_conf = extract_features.confs[conf.get("local_features", "xfeat")]
     if kind == "vlad" or from_features:
-        xfeat, preprocessing, half = local_conf["model"], local_conf["preprocessing"], True
+        local, preprocessing, half = local_conf["model"], local_conf["preprocessing"], True
     else:  # GeM from the images, with its own XFeat conf and resize
-        xfeat = conf.get("xfeat", extract_global.confs["gem"]["xfeat"])
+        local = conf.get("xfeat", extract_global.confs["gem"]["xfeat"])
         preprocessing = conf.get("preprocessing", extract_global.confs["gem"]["preprocessing"])
         half = False
     return {"output": conf["output"],
             "model": {"name": MODEL_NAMES[kind], "model_path": None if model_path is None else str(model_path),
-                      "xfeat": {k: v for k, v in xfeat.items() if k != "name"}, "half_inputs": half},
+                      "local": {**copy.deepcopy(local), "name": _our_model_name(local.get("name", "xfeat"))},
+                      "half_inputs": half},
             "preprocessing": copy.deepcopy(preprocessing)}
 
 
@@ -322,6 +331,19 @@ def hloc_conf_name(step: str, name: str) -> str:
     if name not in where:
         raise KeyError(f"{name!r} is not one of our {step} confs (ours: {sorted(where)})")
     return where[name]
+
+
+def hloc_matcher(conf: dict):
+    """The model of an hloc ``match_features`` conf (hloc's or one of ours registered), loaded as hloc's
+    ``match_features.main`` loads it (``dynamic_load(hloc.matchers, conf['model']['name'])``)."""
+    import_hloc()
+    register()
+    from hloc import matchers
+    from hloc.utils.base_model import dynamic_load
+    if not isinstance(conf, dict) or "name" not in (conf.get("model") or {}):
+        raise ValueError(f"an hloc matcher conf is a dict with model.name (e.g. hloc's match_features.confs"
+                         f"['superglue']), not {conf!r}")
+    return dynamic_load(matchers, conf["model"]["name"])(conf["model"])
 
 
 # ----------------------------------------------------------------------------- the global fit

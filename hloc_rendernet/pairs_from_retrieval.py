@@ -69,6 +69,15 @@ def apply_whitening(x: torch.Tensor, mean: np.ndarray, projection: np.ndarray) -
     return torch.nn.functional.normalize(y, dim=1).float()
 
 
+def whitened(db_desc: torch.Tensor, query_desc: torch.Tensor, reg: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
+    """(database (N, d), queries (Q, d)): both whitened by a PCA learned on the database descriptors (N, D) and
+    L2-normalised (:func:`apply_whitening`); ``main`` with ``whiten`` ranks by the cosine of these."""
+    mean, projection, _ = fit_pca_whitening(db_desc.numpy(), dim=None, reg=reg)
+    logger.info("Whitening learned on %d database descriptors (%d -> %d dims).", len(db_desc), db_desc.shape[1],
+                projection.shape[0])
+    return apply_whitening(db_desc, mean, projection), apply_whitening(query_desc, mean, projection)
+
+
 def top_pairs(sim: torch.Tensor, invalid: torch.Tensor, k: int, min_score: float | None = 0.0):
     """Indices (i, j) of the k best valid columns j of each row i of sim (Q, N), best first."""
     sim = sim.masked_fill(invalid, float("-inf"))
@@ -130,11 +139,8 @@ def main(descriptors: Path, output: Path, num_matched: int, query_prefix=None, q
     db_desc = read_descriptors(db_names, db_paths, name2db)
     query_desc = read_descriptors(query_names, [Path(descriptors)], {n: 0 for n in query_names_h5})
     if whiten:
-        mean, projection, _ = fit_pca_whitening(db_desc.numpy(), dim=None, reg=whiten_reg)
+        db_desc, query_desc = whitened(db_desc, query_desc, whiten_reg)
         min_score = None
-        logger.info("Whitening learned on %d database descriptors (%d -> %d dims).", len(db_names),
-                    db_desc.shape[1], projection.shape[0])
-        db_desc, query_desc = apply_whitening(db_desc, mean, projection), apply_whitening(query_desc, mean, projection)
     sim = torch.nn.functional.normalize(query_desc, dim=1) @ torch.nn.functional.normalize(db_desc, dim=1).T
     self_pair = torch.from_numpy(np.array(query_names)[:, None] == np.array(db_names)[None])
     pairs = [(query_names[i], db_names[j]) for i, j in top_pairs(sim, self_pair, num_matched, min_score)]

@@ -11,7 +11,8 @@ For a query localized at a coarse cam_from_world T0:
 2. describe its projected keypoints with RenderNet_L (``describe: rendernet``; ``projected`` keeps the sources'
    descriptors, for the ablation), exactly as :mod:`build_virtual_db` does;
 3. match the query's local features against them with the pipeline's matcher (``matcher``: a
-   :mod:`match_features` conf name);
+   :mod:`match_features` conf name, or an hloc ``match_features`` conf dict, whose model hloc loads and runs as
+   its ``match_features`` does: :func:`hloc_plugin.hloc_matcher`);
 4. PnP with the query's camera on the query keypoints and the virtual keypoints' 3D points.
 
 Acceptance rule (``accept``): ``shared_inliers`` (default) scores the pose being refined and the refined one on
@@ -53,7 +54,7 @@ default_conf = {
     "describe": "rendernet",    # 'rendernet' (RenderNet_L) | 'projected' (the sources' descriptors)
     "render_max_size": None,    # long side (px) of the virtual view at the coarse pose; None: the sources' (a
                                 # larger view only magnifies them, and RenderNet_L's cost grows with its area)
-    "matcher": "NN-mutual",     # a match_features conf
+    "matcher": "NN-mutual",     # a match_features conf name, or an hloc match_features conf (dict)
     "min_keypoints": 20,        # fewer projected keypoints: the round is skipped (logged)
     **source_conf,              # the sources and RenderNet_L's descriptors, as build_virtual_db's
     "render": {},               # render conf over the checkpoint's
@@ -76,8 +77,9 @@ class PoseRefiner:
             raise ValueError(f"pose refinement: accept must be one of {ACCEPT_RULES}, not {conf['accept']!r}")
         if conf["describe"] not in ("rendernet", "projected"):
             raise ValueError(f"pose refinement: describe must be 'rendernet' or 'projected', not {conf['describe']!r}")
-        if conf["matcher"] not in match_confs:
-            raise ValueError(f"pose refinement: unknown matcher {conf['matcher']!r} (known: {sorted(match_confs)})")
+        if not isinstance(conf["matcher"], dict) and conf["matcher"] not in match_confs:
+            raise ValueError(f"pose refinement: unknown matcher {conf['matcher']!r} (known: {sorted(match_confs)}, "
+                             "or an hloc match_features conf dict)")
         self.conf = conf
         self.checkpoint = None if checkpoint is None else Path(checkpoint)  # its sha256 goes to the results record
         self.device = torch.device(conf["device"] or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -98,8 +100,13 @@ class PoseRefiner:
                                               "source_cache", "source_resize_max")}
         self.provider = SourceProvider(dataset, features, provider_conf, self.device,
                                        checkpoint_teachers(ckpt).get("local"))
-        mconf = match_confs[conf["matcher"]]["model"]
-        self.matcher = get_model(mconf["name"])(mconf).eval().to(self.device)
+        self.hloc_matcher = isinstance(conf["matcher"], dict)
+        if self.hloc_matcher:  # an hloc conf: hloc's model, loaded as hloc's match_features loads it
+            from .hloc_plugin import hloc_matcher
+            self.matcher = hloc_matcher(conf["matcher"]).eval().to(self.device)
+        else:
+            mconf = match_confs[conf["matcher"]]["model"]
+            self.matcher = get_model(mconf["name"])(mconf).eval().to(self.device)
 
     def source_size(self, floor: Optional[str]) -> int:
         """The long side of the database views of a floor (of the first one: the cutouts share a camera)."""
@@ -137,6 +144,10 @@ class PoseRefiner:
                 "descriptors1": virtual["descriptors"][None].to(self.device),
                 "scores1": virtual["scores"][None].to(self.device),
                 "image_size1": torch.tensor(virtual_size, dtype=torch.float32)[None].to(self.device)}
+        if self.hloc_matcher:  # hloc's matchers read the image sizes from empty images (hloc's FeaturePairsDataset)
+            for i in "01":
+                w, h = (int(v) for v in data[f"image_size{i}"][0])
+                data[f"image{i}"] = torch.empty((1, 1, h, w), device=self.device)
         return self.matcher(data)["matches0"][0].cpu().numpy()
 
     def refine(self, query: dict, camera: dict, cam_from_world: np.ndarray, num_inliers: int, floor: Optional[str],

@@ -42,6 +42,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Iterable
 
@@ -327,6 +328,41 @@ def write_text(path: Path, text: str, record: dict):
     tmp.write_text(text)
     os.replace(tmp, path)
     write_record(path, record)
+
+
+def copy_file(src: Path, dst: Path, overwrite: bool = False, kept=None, record: dict | None = None) -> Path:
+    """Copy src (and its provenance) to dst atomically (a half-copied file never has dst's name); returns dst.
+
+    An existing dst is kept if it is a copy of src: its record, without what build_virtual_db derived, is src's
+    (``kept(dst_record, src_record)`` decides instead when given); a stale copy of ours is replaced under
+    overwrite, else refused; a file without our record is never touched. ``record``: the record the copy gets
+    where src has none of ours (a file another tool wrote, such as hloc's ``extract_features``)."""
+    src, dst = Path(src), Path(dst)
+    own_rec = read_record(src)
+    src_rec = own_rec if own_rec is not None else record
+    if dst.exists():
+        old = check_owned(dst, src_rec["step"] if src_rec else "?", "copied file")
+        ok = kept(old, src_rec) if kept is not None else \
+            src_rec is not None and same(base_record(old), base_record(src_rec))
+        if ok:
+            return dst
+        if not overwrite:
+            diff = first_difference(base_record(old), src_rec or {})
+            raise ProvenanceError(f"{dst} is not a copy of {src} any more ({diff}): {HOW}")
+        remove(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".copy-partial")
+    shutil.copyfile(src, tmp)
+    if own_rec is None and record is not None and is_h5(dst):  # the HDF5 root attribute, inside the copy
+        import h5py
+        with h5py.File(tmp, "a") as fd:
+            write_record(tmp, record, fd)
+    if sidecar(src).exists():
+        shutil.copyfile(sidecar(src), sidecar(dst))
+    tmp.replace(dst)
+    if own_rec is None and record is not None and not is_h5(dst):
+        write_record(dst, record)
+    return dst
 
 
 def report_record(path: Path | None, step: str, what: str = "report") -> dict | None:

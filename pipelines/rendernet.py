@@ -27,12 +27,11 @@ train's ``cache.dir``): the second run loads the frames' teacher outputs the fir
 from __future__ import annotations
 
 import argparse
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from hloc_rendernet import (build_virtual_db, evaluate, extract_features, extract_global, filenames, localize, logger,
-                            match_features, pairs_from_overlaps, pairs_from_retrieval, provenance, train)
+from hloc_rendernet import (build_virtual_db, evaluate, extract_features, extract_global, filenames, hloc_va, localize,
+                            logger, match_features, pairs_from_overlaps, pairs_from_retrieval, provenance, train)
 from hloc_rendernet import virtual_views as vv
 from hloc_rendernet.conf import merge_conf
 from hloc_rendernet.datasets.inloc import InLocDataset
@@ -40,15 +39,9 @@ from hloc_rendernet.io import list_h5_names
 from hloc_rendernet.pose_refinement import PoseRefiner, default_conf as refine_defaults
 from pipelines import inloc
 
-# The global descriptor of a virtual view (``build``): by default the database's global teacher (VLAD) on the
-# view's own local descriptors (RenderNet_L's revised ones; the projected ones for "w/o local"), since the learned
-# RenderNet_G does not learn our database-fitted VLAD (see the README): its row is kept beside them.
-TEACHER_GLOBAL = {"global_descriptor": "teacher"}
-# The PnP of the VA rows (over localize.confs["inloc"]): besides the pooled RANSAC, one RANSAC per retrieved view,
-# the hypothesis most pooled correspondences agree with kept (localize.estimate_pose). Chosen on the development
-# set (the demo seeds); the "Baseline (per-view hypotheses)" row gives the stock baseline the same PnP, so that
-# the table separates what VA adds from what the PnP adds.
-VA_LOCALIZATION = {"hypotheses": "per_view"}
+# The VA rows' virtual-view global descriptor and PnP (the reasons beside their definitions in hloc_va, whose
+# confs run the same rows from an hloc script)
+TEACHER_GLOBAL, VA_LOCALIZATION = hloc_va.TEACHER_GLOBAL, hloc_va.VA_LOCALIZATION
 
 
 @dataclass(frozen=True)
@@ -158,31 +151,6 @@ def database_files(dataset: InLocDataset, outputs: Path, local: str = inloc.DEFA
             "local": local, "global": global_, "matcher": matcher, "num_retrieved": num_retrieved}
 
 
-def _copy(src: Path, dst: Path, overwrite: bool = False, kept=None):
-    """Copy src (and its provenance sidecar) to dst atomically (a half-copied file never has dst's name).
-
-    An existing dst is kept if it is a copy of src: its record, without what build_virtual_db derived, is src's
-    (``kept(dst_record, src_record)`` decides instead when given); a stale copy of ours is replaced under
-    overwrite, else refused; a file without our record is never touched."""
-    src_rec = provenance.read_record(src)
-    if dst.exists():
-        old = provenance.check_owned(dst, src_rec["step"] if src_rec else "?", "copied file")
-        ok = kept(old, src_rec) if kept is not None else \
-            src_rec is not None and provenance.same(provenance.base_record(old), provenance.base_record(src_rec))
-        if ok:
-            return dst
-        if not overwrite:
-            diff = provenance.first_difference(provenance.base_record(old), src_rec or {})
-            raise provenance.ProvenanceError(f"{dst} is not a copy of {src} any more ({diff}): {provenance.HOW}")
-        provenance.remove(dst)
-    tmp = dst.with_name(dst.name + ".copy-partial")
-    shutil.copyfile(src, tmp)
-    if provenance.sidecar(src).exists():
-        shutil.copyfile(provenance.sidecar(src), provenance.sidecar(dst))
-    tmp.replace(dst)
-    return dst
-
-
 def virtual_database(dataset: InLocDataset, files: dict, row_dir: Path, checkpoint: Path | None, mode: str,
                      build_conf: dict | None = None, virtual_conf: dict | None = None, overwrite: bool = False) -> dict:
     """Copies of the real files with the virtual views of ``mode`` added; returns the row's file paths.
@@ -190,13 +158,13 @@ def virtual_database(dataset: InLocDataset, files: dict, row_dir: Path, checkpoi
     The copies carry the real files' provenance records; build_virtual_db appends its own to their ``derived``
     list, so a build with another checkpoint or conf is refused (or, with overwrite, its views replaced)."""
     row_dir.mkdir(parents=True, exist_ok=True)
-    features = _copy(files["features"], row_dir / files["features"].name, overwrite)
-    global_feats = _copy(files["global_features"], row_dir / files["global_features"].name, overwrite)
-    _copy(files["global_model"], row_dir / files["global_model"].name, overwrite)
+    features = provenance.copy_file(files["features"], row_dir / files["features"].name, overwrite)
+    global_feats = provenance.copy_file(files["global_features"], row_dir / files["global_features"].name, overwrite)
+    provenance.copy_file(files["global_model"], row_dir / files["global_model"].name, overwrite)
     geometry = build_virtual_db.main(dataset.root, features, global_feats, checkpoint, row_dir, mode=mode,
                                      conf=build_conf, dataset=dataset, virtual_conf=virtual_conf, overwrite=overwrite)
     # the baseline's matches, kept while they were made from (an ancestor of) the row's features
-    matches = _copy(files["matches"], row_dir / files["matches"].name, overwrite,
+    matches = provenance.copy_file(files["matches"], row_dir / files["matches"].name, overwrite,
                     kept=lambda old, src: old.get("conf_hash") == (src or {}).get("conf_hash")
                     and match_features.made_from(old, features) is None)
     return {"features": features, "global_features": global_feats, "matches": matches, "geometry": geometry,

@@ -89,8 +89,14 @@ def test_confs_name_our_wrapped_models():
     vlad = hloc_plugin.hloc_global_conf({"output": "g", "model": {"name": "vlad"}},
                                         local_conf={"model": {"name": "xfeat", "max_keypoints": 7},
                                                     "preprocessing": {"resize_max": 320}}, model_path="m.npz")
-    assert vlad["model"] == {"name": "rendernet_vlad", "model_path": "m.npz", "xfeat": {"max_keypoints": 7},
-                             "half_inputs": True}
+    assert vlad["model"] == {"name": "rendernet_vlad", "model_path": "m.npz",
+                             "local": {"name": "xfeat", "max_keypoints": 7}, "half_inputs": True}
+    # the local model of the conf, ours (a registered hloc name translated back), is the one VLAD sees
+    registered = hloc_plugin.hloc_local_conf({"model": {"name": "superpoint_standin"}, "preprocessing": {}})
+    assert registered["model"]["name"] == "rendernet_superpoint_standin"
+    standin = hloc_plugin.hloc_global_conf({"output": "g", "model": {"name": "vlad"}}, local_conf=registered,
+                                           model_path="m.npz")
+    assert standin["model"]["local"] == {"name": "superpoint_standin"}
     assert vlad["preprocessing"] == {"resize_max": 320}  # VLAD sees what the local features saw
     with pytest.raises(ValueError, match="needs model_path.*fit_global"):
         hloc_plugin.OfflineGlobal({"kind": "vlad"})

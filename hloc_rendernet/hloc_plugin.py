@@ -172,17 +172,20 @@ EXTRACTORS: dict[str, tuple[Callable[[], type], dict]] = {
     # SuperPoint's interface with fixed random weights: the offline test of a SuperPoint-taught RenderNet in an hloc
     # script (hloc's own "superpoint" extractor runs the real one)
     "rendernet_superpoint_standin": (lambda: get_model("superpoint_standin"), {}),
+    "rendernet_aliked": (lambda: get_model("aliked"), {}),
     "rendernet_vlad": (lambda: OfflineGlobal, {"kind": "vlad"}),
     "rendernet_gem": (lambda: OfflineGlobal, {"kind": "gem"}),
 }
 MATCHERS: dict[str, tuple[Callable[[], type], dict]] = {
     "rendernet_nearest_neighbor": (lambda: get_model("nearest_neighbor"), {}),
     "rendernet_lighterglue": (lambda: get_model("lighterglue"), {}),
+    "rendernet_aliked_lightglue": (lambda: get_model("aliked_lightglue"), {}),
 }
 # our model names (teachers.get_model) -> the hloc module that wraps them
 MODEL_NAMES = {"xfeat": "rendernet_xfeat", "superpoint_standin": "rendernet_superpoint_standin",
                "nearest_neighbor": "rendernet_nearest_neighbor",
                "NN": "rendernet_nearest_neighbor", "lighterglue": "rendernet_lighterglue",
+               "aliked": "rendernet_aliked", "aliked_lightglue": "rendernet_aliked_lightglue",
                "vlad": "rendernet_vlad", "gem": "rendernet_gem"}
 
 

@@ -117,9 +117,10 @@ def test_register_is_idempotent_and_never_shadows_hloc(hloc, monkeypatch):
     where = hloc_plugin.register()
     sizes = len(h_extract.confs), len(h_match.confs)
     assert hloc_plugin.register() == where and (len(h_extract.confs), len(h_match.confs)) == sizes
-    assert where["extract_features"] == {n: n for n in ("xfeat", "xfeat-dense", "vlad", "gem")}
+    assert where["extract_features"] == {**{n: n for n in ("xfeat", "xfeat-dense", "vlad", "gem")},
+                                         "aliked-n16": "rendernet-aliked-n16"}  # hloc has its own aliked-n16
     assert where["match_features"] == {"NN-mutual": "rendernet-NN-mutual", "NN-ratio": "rendernet-NN-ratio",
-                                       "lighterglue": "lighterglue"}
+                                       "lighterglue": "lighterglue", "aliked+lightglue": "rendernet-aliked+lightglue"}
     assert h_match.confs["NN-mutual"] == stock_nn  # hloc's own conf kept
     for root, name in ((extractors, "rendernet_xfeat"), (extractors, "rendernet_vlad"),
                        (matchers, "rendernet_nearest_neighbor"), (matchers, "rendernet_lighterglue")):

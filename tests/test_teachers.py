@@ -51,7 +51,7 @@ def test_get_model_resolves_names():
     assert get_model("matchers.LighterGlue") is LighterGlue
     assert get_model("gem") is GeM
     assert set(MODELS) >= {"xfeat", "nearest_neighbor", "lighterglue", "gem", "vlad"}
-    with pytest.raises(ValueError, match="defines 2 models"):
+    with pytest.raises(ValueError, match="defines 3 models"):
         get_model("matchers")
     with pytest.raises(ValueError, match="Unknown teacher model"):
         get_model("superpointt")

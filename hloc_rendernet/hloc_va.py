@@ -127,13 +127,15 @@ def _adopted(path: Path, step: str, teacher: str) -> dict | None:
 
 
 def build_virtual_db(conf: dict, dataset, features: Path, global_features: Path, outputs: Path,
-                     matches: Path | None = None, overwrite: bool = False) -> dict:
+                     matches: Path | None = None, views: list[dict] | None = None, overwrite: bool = False) -> dict:
     """The virtual database of ``conf`` into copies of the hloc files in ``outputs / conf['output']``.
 
     dataset: the InLoc-layout root (or an InLocDataset); features, global_features: the database's hloc files
     (the global file with the ``<stem>-model.npz`` that ``hloc_plugin.fit_global`` saved beside it); matches: the
     baseline's matches, copied for hloc's match_features to add the VA pairs to (it matches only the pairs not in
-    the file: the query-virtual ones), so that the baseline's own file never changes.
+    the file: the query-virtual ones), so that the baseline's own file never changes; views: the virtual views to
+    build (``virtual_views.sample_poses``' dicts, or ``virtual_views.poses_from_file``'s), default sampled with the
+    conf's ``virtual_views``.
     Returns {"features", "global_features", "global_model", "geometry" (, "matches"): paths, "virtual_names": the
     views built, "db_names": the real database names and the virtual ones, the database a VA retrieval ranks}.
     """
@@ -161,7 +163,7 @@ def build_virtual_db(conf: dict, dataset, features: Path, global_features: Path,
                                            record=_adopted(src, step, conf["teacher"]))
     geometry = vdb_step.main(getattr(dataset, "root", None), copies["features"], copies["global_features"],
                              conf["checkpoint"], folder, mode=conf["mode"], conf=conf["build"], dataset=dataset,
-                             virtual_conf=conf["virtual_views"], overwrite=overwrite)
+                             views=views, virtual_conf=conf["virtual_views"], overwrite=overwrite)
     virtual = list_h5_names(geometry)
     real = dataset.database_names()
     return {**copies, "geometry": geometry, "virtual_names": virtual, "db_names": real + virtual}

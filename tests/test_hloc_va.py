@@ -3,13 +3,15 @@ installed, the script of hloc's own calls plus ours on the tiny preset against p
 XFeat and with the SuperPoint stand-in."""
 
 import json
+import shutil
 
 import h5py
 import numpy as np
 import pytest
 import torch
 
-from hloc_rendernet import extract_features, filenames, hloc_plugin, hloc_va, io, pairs_from_retrieval
+from hloc_rendernet import extract_features, filenames, hloc_plugin, hloc_va, io, pairs_from_retrieval, provenance
+from hloc_rendernet.hloc_va import TEACHER_GLOBAL
 from hloc_rendernet.datasets.inloc import parse_cutout_name
 from hloc_rendernet.geometry import pose_error
 from hloc_rendernet.rendernet import RenderNet, save_checkpoint
@@ -96,6 +98,39 @@ def test_build_refuses_missing_files_and_model(tmp_path, env):
     with pytest.raises(FileNotFoundError, match="fitted global model .*fit_global"):
         hloc_va.build_virtual_db(conf, env["dataset"], env["clean"] / "feats.h5", glob, tmp_path)
     assert not (tmp_path / conf["output"]).exists()  # nothing written before the checks
+
+
+def _without_record(src, dst):
+    """A copy of one of our HDF5 files as hloc would have written it: no provenance record."""
+    dst.write_bytes(src.read_bytes())
+    with h5py.File(dst, "a") as fd:
+        del fd.attrs[provenance.H5_ATTR]
+    assert provenance.read_record(dst) is None
+    return dst
+
+
+def test_build_into_copies_of_files_without_our_record(tmp_path, env):
+    """hloc's files (no record of ours) are copied, never written; a rerun reuses the copies while the originals are
+    unchanged, and refuses them, naming the file, once an original changed."""
+    hl = tmp_path / "hloc"
+    hl.mkdir()
+    feats = _without_record(env["clean"] / "feats.h5", hl / "feats.h5")
+    glob = _without_record(env["clean"] / "global-feats.h5", hl / "global-feats.h5")
+    shutil.copy(env["clean"] / "global-feats-model.npz", hl / "global-feats-model.npz")
+    conf = {**hloc_va.confs["rendernet-projected"], "build": {**TEACHER_GLOBAL, "validate": False}}
+    before = {p: p.read_bytes() for p in (feats, glob)}
+    vdb = hloc_va.build_virtual_db(conf, env["dataset"], feats, glob, tmp_path, views=env["views"][:2])
+    assert all(p.read_bytes() == b for p, b in before.items())  # hloc's own files untouched
+    assert len(vdb["virtual_names"]) == 2 and vdb["db_names"][-2:] == vdb["virtual_names"]
+    with h5py.File(vdb["features"], "r") as fd:
+        assert {"keypoints", "descriptors", "scores", "image_size"} <= set(fd[vdb["virtual_names"][0]])
+    assert provenance.read_record(vdb["features"])["inputs"]["file"].startswith("sha256:")
+    again = hloc_va.build_virtual_db(conf, env["dataset"], feats, glob, tmp_path, views=env["views"][:2])
+    assert again["features"] == vdb["features"]
+    with h5py.File(feats, "a") as fd:  # hloc's extract_features adds an image to the original
+        fd.create_group("another/image.jpg").create_dataset("keypoints", data=np.zeros((1, 2), np.float32))
+    with pytest.raises(provenance.ProvenanceError, match=r"feats.h5 is not a copy of .*feats.h5 any more"):
+        hloc_va.build_virtual_db(conf, env["dataset"], feats, glob, tmp_path, views=env["views"][:2])
 
 
 # ----------------------------------------------------------------------------- with hloc

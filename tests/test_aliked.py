@@ -48,3 +48,24 @@ def test_aliked_and_its_lightglue_match_a_shifted_image():
     moved = b["keypoints"][0][m[valid]] - a["keypoints"][0][valid]
     correct = ((moved - torch.tensor([7.0, 3.0])).norm(dim=1) < 1.5).float().mean()
     assert correct > 0.9, correct
+
+
+@pytest.mark.slow
+def test_teacher_cost_bench_times_each_folders_rows(tiny, tiny_baseline_of, tmp_path):
+    """bench_teacher_cost on two baseline folders of the tiny dataset (XFeat with mutual NN, XFeat with
+    LighterGlue: no extra package needed): both rows of both, the same poses as the folders' results."""
+    from bench import bench_teacher_cost as BT
+    from conftest import TINY_SETTINGS
+    from pipelines import inloc as inloc_pipeline
+    nn_dir, _ = tiny_baseline_of("own")
+    lg_dir = tmp_path / "lighterglue"
+    inloc_pipeline.run(tiny, lg_dir, backend="own", matcher="lighterglue", **TINY_SETTINGS)
+    res = BT.main([nn_dir, lg_dir], tiny, num_queries=2, threads=1, json_path=tmp_path / "cost.json")
+    names = list(res["summary"])
+    assert len(names) == 4 and names[0] == "xfeat + NN-mutual: Baseline" and "lighterglue" in names[2]
+    assert res["summary"][names[0]]["ratio_of_medians"] == 1.0
+    assert all(s["median_s"] > 0 and s["queries"] == 2 for s in res["summary"].values())
+    assert "| xfeat + lighterglue: Baseline (per-view hypotheses) |" in res["table"]
+    assert (tmp_path / "cost.json").exists()
+    done, total = map(int, res["meta"]["checks"].split("/"))
+    assert total == 4 and done == total  # the Baseline rows' poses are the folders' own

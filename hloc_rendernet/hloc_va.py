@@ -49,6 +49,7 @@ import numpy as np
 import torch
 
 from . import build_virtual_db as vdb_step
+from .compat import local_teacher_of, reference_group
 from . import filenames, localize as localize_step, logger, provenance
 from .conf import merge_conf
 from .datasets.inloc import InLocDataset
@@ -149,6 +150,12 @@ def build_virtual_db(conf: dict, dataset, features: Path, global_features: Path,
         raise FileNotFoundError(f"fitted global model {model} not found beside {global_features}: the VA rows need a "
                                 "global model fitted on the database (hloc_plugin.fit_global), so that the virtual "
                                 "views' descriptors live in the real ones' space")
+    spec, dim = local_teacher(conf["teacher"]), local_teacher_of(reference_group(features, "features file",
+                                                                                 ("keypoints", "descriptors")))[1]
+    if spec.descriptor_dim != dim:
+        raise ValueError(f"hloc_va conf {conf['output']!r} names the local features of {conf['teacher']!r} "
+                         f"({spec.descriptor_dim}-d descriptors), features file {features} holds {dim}-d ones: name "
+                         "the conf the features were extracted with")
     folder = Path(outputs) / conf["output"]
     dataset = _dataset(dataset, Path(outputs))
     copies = {}

@@ -97,6 +97,9 @@ def test_build_refuses_missing_files_and_model(tmp_path, env):
     glob.write_bytes((env["clean"] / "global-feats.h5").read_bytes())
     with pytest.raises(FileNotFoundError, match="fitted global model .*fit_global"):
         hloc_va.build_virtual_db(conf, env["dataset"], env["clean"] / "feats.h5", glob, tmp_path)
+    with pytest.raises(ValueError, match=r"superpoint_inloc.*256-d.*holds 64-d"):  # XFeat's features, SuperPoint's conf
+        hloc_va.build_virtual_db({**conf, "teacher": "superpoint_inloc"}, env["dataset"], env["clean"] / "feats.h5",
+                                 env["clean"] / "global-feats.h5", tmp_path)
     assert not (tmp_path / conf["output"]).exists()  # nothing written before the checks
 
 

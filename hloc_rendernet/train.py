@@ -374,7 +374,11 @@ def init_heads(conf: dict, model: RenderNet, local_teacher, gm: GlobalModel, loc
 
 
 def _teacher_names(conf: dict) -> dict:
-    return {"local": conf["teachers"]["local"]["name"], "global": conf["teachers"]["global"]["name"]}
+    """The teachers a checkpoint records: the local one by its spec's name where it has one ('aliked' is
+    'aliked-n16'), else as the conf names it."""
+    local = conf["teachers"]["local"]["name"]
+    spec = find_local_teacher(local)
+    return {"local": spec.name if spec is not None else local, "global": conf["teachers"]["global"]["name"]}
 
 
 def _device(conf: dict) -> torch.device:
@@ -734,6 +738,9 @@ def main(conf: dict, output_dir, resume: bool = False, finetune_dir=None, overwr
     device = _device(conf)
     provenance.write_text(output_dir / RUN_CONF, yaml.safe_dump(conf, sort_keys=False), record)
     lconf = {**conf["teachers"]["local"], "dense": True}
+    spec = find_local_teacher(lconf["name"])
+    if spec is not None:
+        spec.check_conf(lconf)  # e.g. ALIKED's sampler holds aliked-n16's head: another model_name is refused
     teacher_class = get_model(lconf["name"])
     if "normalize_dense" in teacher_class.default_conf:  # XFeat's raw map (a stand-in's is unit per cell)
         lconf["normalize_dense"] = False

@@ -37,6 +37,7 @@ from hloc_rendernet.conf import merge_conf
 from hloc_rendernet.datasets.inloc import InLocDataset
 from hloc_rendernet.io import list_h5_names
 from hloc_rendernet.pose_refinement import PoseRefiner, default_conf as refine_defaults
+from hloc_rendernet.teachers.local_teachers import find_local_teacher
 from pipelines import inloc
 
 # The VA rows' virtual-view global descriptor and PnP (the reasons beside their definitions in hloc_va, whose
@@ -268,13 +269,20 @@ def run_row(dataset: InLocDataset, files: dict, outputs: Path, row: str, checkpo
                          strict=strict, overwrite=overwrite)
 
 
-def train_conf(dataset_dir: Path, global_model: Path, *overrides: dict | None, base: Path = TRAIN_CONF) -> dict:
+def train_conf(dataset_dir: Path, global_model: Path, *overrides: dict | None, base: Path = TRAIN_CONF,
+               local: str | None = None) -> dict:
     """The training conf of the ablation: ``base`` with the dataset's ScanNet-layout sequences for pretraining,
-    its database for fine-tuning, and the database's fitted global model as the global teacher; then each of
-    ``overrides`` over it in turn (:func:`~hloc_rendernet.conf.merge_conf`, as train.load_conf merges)."""
+    its database for fine-tuning, the database's fitted global model as the global teacher and, where ``local``
+    (an extract_features conf name, the pipeline's local features) is another teacher than ``base``'s, that
+    conf's extractor as the local teacher; then each of ``overrides`` over it in turn
+    (:func:`~hloc_rendernet.conf.merge_conf`, as train.load_conf merges)."""
     conf = train.load_conf(base)
     conf["data"].update(scannet_dir=str(Path(dataset_dir) / "scannet"), synthetic=None)
     conf["teachers"]["global"] = {"name": _model_kind(global_model), "model_path": str(global_model)}
+    if local is not None:
+        model = {k: v for k, v in extract_features.confs[local]["model"].items() if k != "dense"}
+        if find_local_teacher(model["name"]) != find_local_teacher(conf["teachers"]["local"]["name"]):
+            conf["teachers"]["local"] = model
     conf["finetune"].update(dataset_dir=str(dataset_dir), global_model_path=str(global_model),
                             pose_cache_dir=str(Path(global_model).parent))  # the pipeline's cutout pose cache
     for i, more in enumerate(overrides):
@@ -289,18 +297,19 @@ def _model_kind(global_model: Path) -> str:
 
 def train_checkpoints(dataset_dir: Path, outputs: Path, global_model: Path, overrides: dict | None = None,
                       render_image_overrides: dict | None = None, which=("pretrain", "finetune", "render_image"),
-                      overwrite: bool = False) -> dict:
+                      overwrite: bool = False, local: str | None = None) -> dict:
     """Train (or reuse: resumed from the last checkpoint) the networks of the ablation rows; returns
     {"pretrain", "finetune", "render_image"} -> checkpoint path (the lowest validation loss of each stage).
     A run folder of another conf is refused unless overwrite (:func:`train.main`); one of the same conf is resumed
     (bit-identical to training it again), also under overwrite."""
     out = {}
     if {"pretrain", "finetune"} & set(which):
-        conf = train_conf(dataset_dir, global_model, overrides)
+        conf = train_conf(dataset_dir, global_model, overrides, local=local)
         _train(conf, outputs / TRAINED["finetune"][0], overwrite, outputs / TEACHER_CACHE)
         out.update({k: trained_checkpoint(outputs, k) for k in ("pretrain", "finetune")})
     if "render_image" in which:
-        conf = train_conf(dataset_dir, global_model, overrides, render_image_overrides, base=RENDER_IMAGE_CONF)
+        conf = train_conf(dataset_dir, global_model, overrides, render_image_overrides, base=RENDER_IMAGE_CONF,
+                          local=local)
         _train(conf, outputs / TRAINED["render_image"][0], overwrite, outputs / TEACHER_CACHE)
         out["render_image"] = trained_checkpoint(outputs, "render_image")
     return out
@@ -359,7 +368,7 @@ def run(dataset_dir: Path, outputs: Path, gt: Path | None = None, rows=tuple(ROW
     missing = tuple(sorted(need - set(checkpoints)))
     if missing:
         checkpoints.update(train_checkpoints(dataset_dir, outputs, files["global_model"], train_overrides,
-                                             which=missing, overwrite=overwrite))
+                                             which=missing, overwrite=overwrite, local=files["local"]))
     for row in rows:
         if ROWS[row].kind != "stock":
             results[row] = run_row(dataset, files, outputs, row, checkpoints, gt, refine_conf, build_conf,

@@ -69,3 +69,55 @@ def test_teacher_cost_bench_times_each_folders_rows(tiny, tiny_baseline_of, tmp_
     assert (tmp_path / "cost.json").exists()
     done, total = map(int, res["meta"]["checks"].split("/"))
     assert total == 4 and done == total  # the Baseline rows' poses are the folders' own
+
+
+def _textured(seed: int, size=(240, 320)) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    base = torch.nn.functional.interpolate(torch.rand(1, 3, 30, 40, generator=gen), size=size, mode="bicubic")
+    return base.clamp(0, 1)
+
+
+@NEEDS
+def test_aliked_dense_map_is_the_spec_and_samples_like_aliked():
+    """With ``dense``: the same keypoints and descriptors as without, the pooled map of the spec's size, and the
+    spec's sampler on that map close to ALIKED's own descriptors (a 1/8 map of a full-resolution one: not exact)."""
+    from hloc_rendernet.teachers.local_teachers import local_teacher
+    spec = local_teacher("aliked")
+    assert spec is local_teacher("aliked-n16") and spec.descriptor_dim == 128 and spec.stride == 8
+    image = _textured(0, (236, 318))  # sides not multiples of 8
+    conf = {**extract_features.confs["aliked-n16"]["model"], "max_keypoints": 512}
+    sparse = get_model("aliked")(conf).eval()({"image": image})
+    pred = get_model("aliked")({**conf, "dense": True}).eval()({"image": image})
+    for key in ("keypoints", "scores", "descriptors"):
+        assert torch.equal(pred[key], sparse[key]), key
+    dense = pred["dense_descriptors"]
+    assert dense.shape == (1, 128, *spec.map_size(236, 318)) == (1, 128, 29, 39)
+    torch.testing.assert_close(dense.norm(dim=1), torch.ones(1, 29, 39), atol=1e-4, rtol=0)
+    sampled = spec.sampler(dense, pred["keypoints"], (318, 236))
+    assert sampled.shape == pred["descriptors"].shape
+    cos = (sampled * pred["descriptors"]).sum(1)[0]
+    assert cos.median() > 0.85, cos.median()
+    nearest = (sampled[0].T @ pred["descriptors"][0]).argmax(1)
+    assert (nearest == torch.arange(len(nearest))).float().mean() > 0.9
+    # differentiable in the map (training), the head frozen
+    leaf = dense.clone().requires_grad_(True)
+    spec.sampler(leaf, pred["keypoints"], (318, 236)).sum().backward()
+    assert leaf.grad.abs().sum() > 0
+    assert not any(p.requires_grad for p in aliked.descriptor_head("aliked-n16").parameters())
+    assert spec.sampler(dense, pred["keypoints"][:, :0], (318, 236)).shape == (1, 128, 0)
+    with pytest.raises(ValueError, match="model_name='aliked-n16'.*aliked-n32"):
+        spec.check_conf({"name": "aliked", "model_name": "aliked-n32"})
+
+
+def test_the_pipeline_trains_rendernet_with_its_local_features(tmp_path, monkeypatch):
+    """pipelines.rendernet's training conf takes the pipeline's local features' extractor as the local teacher
+    where it is another than the training conf's (ALIKED for aliked-n16); XFeat's conf is left as it was."""
+    from pipelines import rendernet as P
+    from hloc_rendernet import train as T
+    monkeypatch.setattr(P, "_model_kind", lambda path: "vlad")
+    base = P.train_conf(tmp_path, tmp_path / "model.npz")
+    assert P.train_conf(tmp_path, tmp_path / "model.npz", local="xfeat") == base
+    conf = P.train_conf(tmp_path, tmp_path / "model.npz", local="aliked-n16")
+    assert conf["teachers"]["local"] == {"name": "aliked", "model_name": "aliked-n16", "max_keypoints": 2048}
+    assert T._teacher_names(conf)["local"] == "aliked-n16"  # what its checkpoint records
+    assert T.with_teacher_grid(conf)["render"]["feature_grid"] == "floor"

@@ -282,7 +282,8 @@ def test_xfeat_spec_describes_xfeat(xfeat):
     assert tuple(pred["dense_descriptors"].shape[1:]) == (spec.descriptor_dim, *spec.map_size(150, 200))
     assert descriptor_head(xfeat, spec) is xfeat.net.block_fusion[2]
     assert local_teacher("superpoint_inloc") is local_teacher("superpoint")
-    assert teacher_of_dim(64) == "xfeat" and teacher_of_dim(256) == "superpoint" and teacher_of_dim(128) is None
+    assert teacher_of_dim(64) == "xfeat" and teacher_of_dim(256) == "superpoint" and teacher_of_dim(128) == "aliked-n16"
+    assert teacher_of_dim(96) is None
     with pytest.raises(ValueError, match="unknown local teacher 'sift'.*xfeat"):
         local_teacher("sift")
     with pytest.raises(TypeError, match="descriptor head"):

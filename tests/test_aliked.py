@@ -121,3 +121,23 @@ def test_the_pipeline_trains_rendernet_with_its_local_features(tmp_path, monkeyp
     assert conf["teachers"]["local"] == {"name": "aliked", "model_name": "aliked-n16", "max_keypoints": 2048}
     assert T._teacher_names(conf)["local"] == "aliked-n16"  # what its checkpoint records
     assert T.with_teacher_grid(conf)["render"]["feature_grid"] == "floor"
+
+
+@NEEDS
+def test_lightglue_takes_keypoints_in_the_outer_half_of_border_pixels():
+    """A virtual view's projected keypoints may lie at x in [-0.5, 0) (hloc's pixel convention), which kornia's
+    LightGlue refuses: they are matched as if on the border, the matches of the others as before."""
+    image = _textured(2)
+    model = get_model("aliked")({**extract_features.confs["aliked-n16"]["model"], "max_keypoints": 256}).eval()
+    a = model({"image": image})
+    size = torch.tensor([[320.0, 240.0]])
+    matcher = get_model("aliked_lightglue")({}).eval()
+    data = {"keypoints0": a["keypoints"], "descriptors0": a["descriptors"], "image_size0": size,
+            "keypoints1": a["keypoints"], "descriptors1": a["descriptors"], "image_size1": size}
+    ref = matcher(data)["matches0"]
+    outside = a["keypoints"].clone()
+    outside[0, 0] = torch.tensor([-0.4, -0.3])
+    on_border = outside.clamp(min=0)
+    m_out = matcher({**data, "keypoints1": outside})["matches0"]
+    m_border = matcher({**data, "keypoints1": on_border})["matches0"]
+    assert torch.equal(m_out, m_border) and (m_out == ref).float().mean() > 0.9

@@ -214,9 +214,12 @@ class LighterGlue(BaseModel):
         feats = {}
         for i in "01":
             desc = data[f"descriptors{i}"].float().transpose(1, 2)  # (B, N, D)
-            feats[f"image{i}"] = {"keypoints": data[f"keypoints{i}"].float(),
-                                  "descriptors": F.normalize(desc, dim=-1),
-                                  "image_size": _image_size(data, int(i))}
+            size = _image_size(data, int(i))
+            # kornia refuses keypoints outside [0, W] x [0, H]; a virtual view's projected keypoints may lie in the
+            # outer half of a border pixel (x in [-0.5, 0), hloc's convention), where hloc's LightGlue just
+            # normalises them: such points are moved onto the border (under half a pixel), the others are unchanged
+            kp = torch.minimum(data[f"keypoints{i}"].float().clamp(min=0), size[:, None])
+            feats[f"image{i}"] = {"keypoints": kp, "descriptors": F.normalize(desc, dim=-1), "image_size": size}
         pred = self.net(feats)
         m0 = pred["matches0"]
         return {"matches0": m0, "matching_scores0": torch.where(m0 >= 0, pred["matching_scores0"], 0.0)}

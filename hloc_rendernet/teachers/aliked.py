@@ -18,8 +18,8 @@ so ALIKED's spec (``teachers.local_teachers.ALIKED_N16``) describes it by its ma
 (``dense_descriptors``, (B, 128, H // 8, W // 8), unit per cell), and samples descriptors from such a map as
 ALIKED samples its own: upsampled x 8 (bilinear), L2-normalised per pixel, through ALIKED's own frozen SDDH
 (:func:`sample_aliked_descriptors`). On cutouts of the benchmark preset at 512 x 384 the descriptors sampled so
-from the pooled map of the real image have a median cosine of 0.92 - 0.96 with ALIKED's own, and 99% of them have
-their own descriptor as nearest neighbour (``tests/test_aliked.py`` checks a bound on a test image). The SDDH
+from the pooled map of the real image have a median cosine of 0.92 - 0.96 with ALIKED's own (docs/design.md,
+"Teachers"; ``tests/test_aliked.py`` checks a bound on a test image). The SDDH
 is ALIKED's last descriptor layer: it plays the part of the copied and frozen ``head`` of the other teachers.
 """
 

@@ -54,7 +54,7 @@ from . import filenames, localize as localize_step, logger, provenance
 from .conf import merge_conf
 from .datasets.inloc import InLocDataset
 from .extract_features import parse_image_list
-from .io import atomic_h5, list_h5_names, write_group
+from .io import atomic_h5, find_pair, list_h5_names, open_h5, parse_retrieval, write_group
 from .pairs_from_retrieval import read_descriptors, whitened
 from .pose_refinement import PoseRefiner
 from .rendernet import checkpoint_teachers, load_checkpoint
@@ -125,6 +125,32 @@ def _adopted(path: Path, step: str, teacher: str) -> dict | None:
         return None
     return provenance.make_record(step, {"made_by": "hloc", "teacher": teacher},
                                   {"file": provenance.file_identity(path)})
+
+
+def check_matched(pairs: Path, matches: Path, skip_matches: int = 10) -> dict[str, int]:
+    """{query: its most matches with one retrieved view} of a pairs file's queries; ValueError naming the queries
+    none of whose retrieved views has ``skip_matches`` matches. hloc's ``localize_inloc`` skips such views and then
+    stops on numpy's "need at least one array to concatenate" without naming the query; call this before it.
+    A pair missing from the matches file is a KeyError naming both files."""
+    best = {}
+    with open_h5(matches, what="matches file") as fd:
+        for query, retrieved in parse_retrieval(pairs).items():
+            counts = []
+            for r in retrieved:
+                try:
+                    key, _ = find_pair(fd, query, r)
+                except KeyError:
+                    raise KeyError(f"pair ({query}, {r}) of {pairs} is not in matches file {matches}: match the "
+                                   "pairs file first") from None
+                counts.append(int(np.count_nonzero(fd[key]["matches0"][()] > -1)))
+            best[query] = max(counts, default=0)
+    short = sorted(q for q, n in best.items() if n < skip_matches)
+    if short:
+        raise ValueError(f"{len(short)} of {len(best)} queries of {pairs} have no retrieved view with {skip_matches} "
+                         f"matches in {matches} (e.g. {short[0]}: at most {best[short[0]]}); hloc's localize_inloc "
+                         "cannot localize them: lower skip_matches, extract more keypoints, or localize with "
+                         "hloc_rendernet.localize, which reports such queries as failures")
+    return best
 
 
 def build_virtual_db(conf: dict, dataset, features: Path, global_features: Path, outputs: Path,

@@ -51,6 +51,7 @@ def main(dataset: Path, outputs: Path, checkpoint: Path, teacher: str = "xfeat",
     global_path = extract_features.main(global_conf, dataset, outputs, image_list=queries + db)
     pairs_from_retrieval.main(global_path, loc_pairs, num_matched=num_retrieved, query_list=queries, db_list=db)
     match_path = match_features.main(matcher_conf, loc_pairs, feature_conf["output"], outputs)
+    hloc_va.check_matched(loc_pairs, match_path, skip_matches=10)  # localize_inloc's crash, named beforehand
     with seeded_ransac(0):  # localize_inloc leaves pycolmap's RANSAC unseeded
         localize_inloc.main(dataset, loc_pairs, feature_path, match_path, results["Baseline"], skip_matches=10)
     # the control: the same files, the VA rows' PnP

@@ -226,3 +226,23 @@ def test_hloc_script_runs_with_another_teacher(tiny, tmp_path, monkeypatch, teac
     assert logs["refinement"]["matcher"]["model"]["name"].endswith(matcher_model)
     assert any(log.get("num_virtual_inliers", 0) > 0 for log in logs["loc"].values())
     assert all(io.read_poses(path) for path in results.values())
+
+
+def test_check_matched_names_the_queries_localize_inloc_cannot_localize(tmp_path):
+    """A query none of whose retrieved views has skip_matches matches is named before hloc's localize_inloc would
+    stop on numpy's error; a pair missing from the matches file names both files; nothing is written."""
+    pairs = tmp_path / "pairs.txt"
+    io.write_pairs(pairs, [("q1.jpg", "a.jpg"), ("q1.jpg", "b.jpg"), ("q2.jpg", "a.jpg")])
+    matches = tmp_path / "matches.h5"
+    with h5py.File(matches, "w") as fd:
+        for (q, r), n in ((("q1.jpg", "a.jpg"), 3), (("q1.jpg", "b.jpg"), 12), (("q2.jpg", "a.jpg"), 4)):
+            m = np.full(20, -1, np.int32)
+            m[:n] = np.arange(n)
+            fd.create_group(io.names_to_pair(q, r)).create_dataset("matches0", data=m)
+    assert hloc_va.check_matched(pairs, matches, skip_matches=4) == {"q1.jpg": 12, "q2.jpg": 4}
+    with pytest.raises(ValueError, match=r"1 of 2 queries .* q2\.jpg: at most 4\).*skip_matches"):
+        hloc_va.check_matched(pairs, matches, skip_matches=10)
+    io.write_pairs(pairs, [("q1.jpg", "c.jpg")])
+    with pytest.raises(KeyError, match=r"\(q1\.jpg, c\.jpg\) of .*pairs\.txt is not in matches file .*matches\.h5"):
+        hloc_va.check_matched(pairs, matches)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["matches.h5", "pairs.txt"]

@@ -55,14 +55,17 @@ def test_aliked_and_its_lightglue_match_a_shifted_image():
 
 
 @pytest.mark.slow
-def test_teacher_cost_bench_times_each_folders_rows(tiny, tiny_baseline_of, tmp_path):
+def test_teacher_cost_bench_times_each_folders_rows(tiny, tiny_baseline_of, tmp_path, monkeypatch):
     """bench_teacher_cost on two baseline folders of the tiny dataset (XFeat with mutual NN, XFeat with
     LighterGlue: no extra package needed): both rows of both, the same poses as the folders' results."""
     from bench import bench_teacher_cost as BT
-    from conftest import TINY_SETTINGS
+    from conftest import TINY_SETTINGS, copy_outputs
     from pipelines import inloc as inloc_pipeline
     nn_dir, _ = tiny_baseline_of("own")
     lg_dir = tmp_path / "lighterglue"
+    for shared in ("feats-*", "points3d-*", "global-feats-*", "pairs-*"):  # the same features: reused, not redone
+        copy_outputs(nn_dir, lg_dir, shared)
+    monkeypatch.setitem(extract_features.DEFAULT_PREPROCESSING, "reduced_decode", False)  # as tiny_baseline_of's
     inloc_pipeline.run(tiny, lg_dir, backend="own", matcher="lighterglue", **TINY_SETTINGS)
     res = BT.main([nn_dir, lg_dir], tiny, num_queries=2, threads=1, json_path=tmp_path / "cost.json")
     names = list(res["summary"])

@@ -24,14 +24,21 @@ MAX_DESCRIPTOR_CHANGE = 1e-3  # at those keypoints: about four float16 steps of 
 MAX_SCORE_CHANGE = 1e-3
 
 
-def _baseline(dataset: Path, outputs: Path, threads: int) -> Path:
-    """The baseline pipeline in a fresh process with ``threads`` OpenMP threads; its outputs folder."""
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
-    cmd = [sys.executable, "-m", "pipelines.inloc", "--dataset", str(dataset), "--outputs", str(outputs),
-           "--backend", "own", "--num_retrieved", "3", "--resize_max", str(TINY_SETTINGS["resize_max"])]
-    done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr[-3000:]
-    return outputs
+def _baselines(dataset: Path, runs: dict[Path, int]) -> list[Path]:
+    """The baseline pipeline in fresh processes, side by side, one per outputs folder with its number of OpenMP
+    threads; the outputs folders. (Side by side only shares the cores: each run's results depend on its own
+    thread count alone.)"""
+    procs = []
+    for outputs, threads in runs.items():
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+        cmd = [sys.executable, "-m", "pipelines.inloc", "--dataset", str(dataset), "--outputs", str(outputs),
+               "--backend", "own", "--num_retrieved", "3", "--resize_max", str(TINY_SETTINGS["resize_max"])]
+        log = outputs.with_name(outputs.name + ".log")  # a file, not a pipe: a full pipe would stall a run
+        with open(log, "w") as fd:
+            procs.append((subprocess.Popen(cmd, cwd=REPO, env=env, stdout=fd, stderr=subprocess.STDOUT), log))
+    for proc, log in procs:
+        assert proc.wait(timeout=600) == 0, log.read_text()[-3000:]
+    return list(runs)
 
 
 def _groups(path: Path) -> dict:
@@ -48,9 +55,8 @@ def _groups(path: Path) -> dict:
 
 @pytest.mark.slow
 def test_one_thread_count_repeats_and_another_moves_features_by_rounding_only(tiny, tmp_path):
-    one = _baseline(tiny, tmp_path / "one-thread", 1)
-    again = _baseline(tiny, tmp_path / "one-thread-again", 1)
-    two = _baseline(tiny, tmp_path / "two-threads", 2)
+    one, again, two = _baselines(tiny, {tmp_path / "one-thread": 1, tmp_path / "one-thread-again": 1,
+                                        tmp_path / "two-threads": 2})
 
     results = sorted(p.name for p in one.glob("InLoc_*_baseline.txt"))
     assert len(results) == 1

@@ -40,6 +40,17 @@ def pytest_collection_modifyitems(config, items):
         config._slow_deselected = len(slow)
 
 
+def pytest_collection_finish(session):
+    """The GPU check's dry run starts in the background here when its test is selected (test_device_check)."""
+    import test_device_check
+    test_device_check.start_if_selected(session)
+
+
+def pytest_sessionfinish(session):
+    import test_device_check
+    test_device_check.stop(session)
+
+
 def pytest_terminal_summary(terminalreporter, config):
     n = getattr(config, "_slow_deselected", 0)
     if n:

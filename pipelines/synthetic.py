@@ -1,7 +1,7 @@
 """The embedded demo: generate an InLoc-layout building, run the baseline and RenderNet, print the table.
 
     python -m pipelines.synthetic [--preset demo|benchmark|tiny] [--seed N] [--outputs DIR]
-        [--baseline_only | --ablation]
+        [--baseline_only | --ablation | --rows ROW ...] [--fill_holes R]
 
 By default: the Baseline, Baseline (per-view hypotheses), VA (RenderNet) and VA + PR (full RenderNet) rows
 (:data:`pipelines.rendernet.DEMO_ROWS`), after training RenderNet on the
@@ -44,17 +44,27 @@ TRAIN = {
 }
 
 
+def train_overrides(preset: str, fill_holes: int = 0) -> dict:
+    """The preset's training overrides (``TRAIN``), with I_p's holes filled within ``fill_holes`` px (the render
+    conf's ``fill_holes``; the checkpoint carries it to the virtual database and PR) where it is not 0."""
+    overrides = dict(TRAIN.get(preset) or {})
+    if fill_holes:
+        overrides["render"] = {**overrides.get("render", {}), "fill_holes": int(fill_holes)}
+    return overrides
+
+
 def run(preset: str = "demo", seed: int = 0, outputs: Path | None = None, data: Path | None = None,
-        rows=rendernet.DEMO_ROWS, overwrite: bool = False, **inloc_kwargs) -> dict:
+        rows=rendernet.DEMO_ROWS, overwrite: bool = False, fill_holes: int = 0, **inloc_kwargs) -> dict:
     """Generate (or reuse) the preset's dataset and run the rows of the ablation on it (the InLoc pipeline,
-    then VA / PR); returns {row: evaluation}."""
+    then VA / PR); returns {row: evaluation}. fill_holes: :func:`train_overrides`."""
     outputs = Path(outputs or f"outputs/{preset}-{seed}")
     data = Path(data or outputs / "dataset")
     synthetic.main(data, preset=preset, seed=seed)
     settings = {**SETTINGS.get(preset, {}), **{k: v for k, v in inloc_kwargs.items() if v is not None}}
     if tuple(rows) == ("Baseline",):
         return {"Baseline": inloc.run(data, outputs, overwrite=overwrite, **settings).evaluation}
-    return rendernet.run(data, outputs, rows=rows, train_overrides=TRAIN.get(preset), overwrite=overwrite, **settings)
+    return rendernet.run(data, outputs, rows=rows, train_overrides=train_overrides(preset, fill_holes),
+                         overwrite=overwrite, **settings)
 
 
 if __name__ == "__main__":
@@ -67,6 +77,8 @@ if __name__ == "__main__":
     which.add_argument("--baseline_only", action="store_true", help="the Baseline row only")
     which.add_argument("--rows", nargs="+", choices=list(rendernet.ROWS),
                        help="these rows only (e.g. to redo the rows a new network changes; eval.json keeps the others)")
+    parser.add_argument("--fill_holes", type=int, default=0,
+                        help="fill I_p's holes within this many px (render conf fill_holes; 0, the default: off)")
     inloc.add_arguments(parser, outputs_required=False)  # default outputs/{preset}-{seed}
     parser.set_defaults(num_retrieved=None)  # default: the preset's SETTINGS
     args = parser.parse_args()
@@ -74,4 +86,4 @@ if __name__ == "__main__":
         ("Baseline",) if args.baseline_only else rendernet.DEMO_ROWS
     run(args.preset, args.seed, args.outputs, args.data, rows, local=args.local, global_=args.global_,
         matcher=args.matcher, num_retrieved=args.num_retrieved, resize_max=args.resize_max, backend=args.backend,
-        thresholds=args.thresholds, strict=args.strict, overwrite=args.overwrite)
+        thresholds=args.thresholds, strict=args.strict, overwrite=args.overwrite, fill_holes=args.fill_holes)

@@ -198,3 +198,18 @@ def test_refuses_foreign_dirs_and_overwrite_keeps_user_files(tiny, tmp_path):
     common = sorted(k for k in set(h0) & set(h1) if k.lower().endswith((".jpg", ".mat", ".png")))
     assert common
     assert sum(h0[k] != h1[k] for k in common) > 0.9 * len(common)
+
+
+def test_pipeline_fill_holes_reaches_the_training_conf(tmp_path, monkeypatch):
+    """pipelines.synthetic --fill_holes R: the preset's training overrides plus render.fill_holes (the checkpoint
+    then carries it to the virtual database and PR); 0 leaves the preset's overrides as they are."""
+    from pipelines import synthetic as pipeline
+    assert pipeline.train_overrides("inloc") == pipeline.TRAIN["inloc"]
+    filled = pipeline.train_overrides("inloc", 2)
+    assert filled["render"] == {"fill_holes": 2} and filled["finetune"] == pipeline.TRAIN["inloc"]["finetune"]
+    assert "render" not in pipeline.TRAIN["inloc"]  # the preset's dict is not changed
+    seen = {}
+    monkeypatch.setattr(pipeline.synthetic, "main", lambda data, **kw: data)
+    monkeypatch.setattr(pipeline.rendernet, "run", lambda data, outputs, **kw: seen.update(kw) or {})
+    pipeline.run("demo", 0, tmp_path, rows=("VA (RenderImageNet)",), fill_holes=3)
+    assert seen["train_overrides"] == {"render": {"fill_holes": 3}} and seen["rows"] == ("VA (RenderImageNet)",)

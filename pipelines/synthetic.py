@@ -47,6 +47,8 @@ TRAIN = {
 def train_overrides(preset: str, fill_holes: int = 0) -> dict:
     """The preset's training overrides (``TRAIN``), with I_p's holes filled within ``fill_holes`` px (the render
     conf's ``fill_holes``; the checkpoint carries it to the virtual database and PR) where it is not 0."""
+    if int(fill_holes) < 0:
+        raise ValueError(f"fill_holes must be 0 (off) or a radius in pixels, not {fill_holes}")
     overrides = dict(TRAIN.get(preset) or {})
     if fill_holes:
         overrides["render"] = {**overrides.get("render", {}), "fill_holes": int(fill_holes)}

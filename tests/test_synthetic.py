@@ -208,6 +208,8 @@ def test_pipeline_fill_holes_reaches_the_training_conf(tmp_path, monkeypatch):
     filled = pipeline.train_overrides("inloc", 2)
     assert filled["render"] == {"fill_holes": 2} and filled["finetune"] == pipeline.TRAIN["inloc"]["finetune"]
     assert "render" not in pipeline.TRAIN["inloc"]  # the preset's dict is not changed
+    with pytest.raises(ValueError, match="fill_holes must be 0 .* not -1"):
+        pipeline.train_overrides("demo", -1)
     seen = {}
     monkeypatch.setattr(pipeline.synthetic, "main", lambda data, **kw: data)
     monkeypatch.setattr(pipeline.rendernet, "run", lambda data, outputs, **kw: seen.update(kw) or {})

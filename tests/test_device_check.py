@@ -28,6 +28,15 @@ def _number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
+def _dry_run(output: Path, workdir: Path, *args: str) -> tuple[list[str], dict]:
+    """The command and environment of ``device_check.sh --dry-run`` (one thread; $OUT, set on a device machine,
+    dropped so that --output decides)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHON": sys.executable}
+    env.pop("OUT", None)
+    return ["bash", str(ROOT / "bench" / "device_check.sh"), "--dry-run", "--output", str(output), "--workdir",
+            str(workdir), *args], env
+
+
 class BackgroundDryRun:
     """``device_check.sh --dry-run`` in a background process, its JSON, logs and work folder in a temporary folder
     (removed by :meth:`stop`)."""
@@ -35,12 +44,9 @@ class BackgroundDryRun:
     def __init__(self):
         self.root = Path(tempfile.mkdtemp(prefix="device-check-dry-run-"))
         self.output, self.log = self.root / "x.json", self.root / "device_check.log"
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHON": sys.executable}
-        env.pop("OUT", None)
+        cmd, env = _dry_run(self.output, self.root / "work")
         with open(self.log, "w") as fd:  # a file, not a pipe: nobody reads a pipe while the suite runs
-            self.proc = subprocess.Popen(["bash", str(ROOT / "bench" / "device_check.sh"), "--dry-run", "--output",
-                                          str(self.output), "--workdir", str(self.root / "work")],
-                                         cwd=self.root, env=env, stdout=fd, stderr=subprocess.STDOUT)
+            self.proc = subprocess.Popen(cmd, cwd=self.root, env=env, stdout=fd, stderr=subprocess.STDOUT)
 
     def wait(self, timeout: float = 900) -> int:
         return self.proc.wait(timeout=timeout)
@@ -106,11 +112,8 @@ def test_a_failing_section_is_recorded_and_the_json_still_written(tmp_path):
     that need it are skipped with the reason, those not selected (--sections) too, and the JSON is written."""
     out = tmp_path / "y.json"
     (tmp_path / "empty").mkdir()
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHON": sys.executable}
-    proc = subprocess.run(["bash", str(ROOT / "bench" / "device_check.sh"), "--dry-run", "--output", str(out),
-                           "--dataset", str(tmp_path / "empty"), "--workdir", str(tmp_path / "work"),
-                           "--sections", "prepare", "build"],
-                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    cmd, env = _dry_run(out, tmp_path / "work", "--dataset", str(tmp_path / "empty"), "--sections", "prepare", "build")
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     sections = json.loads(out.read_text())["sections"]
     assert sections["prepare"]["status"] == "failed" and "InLoc" in sections["prepare"]["log_tail"]

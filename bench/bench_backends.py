@@ -70,8 +70,8 @@ def run(outputs: Path, dataset_dir: Path, num_queries: int = 8, seed: int = 0, t
     work.mkdir(parents=True, exist_ok=True)
     times = {v: [] for v in variants}
     poses = {v: {} for v in variants}
-    same_matches = {v: [] for v in variants}
     names = list(variants)
+    same_matches = {v: [] for v in names[1:]}  # per pair: (the same matches as ours, ours not theirs, ours)
     for i, q in enumerate(chosen):
         pairs = work / f"pairs-{i}.txt"
         write_pairs(pairs, [(q, r) for r in retrieval[q]])
